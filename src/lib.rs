@@ -1,0 +1,12 @@
+//! unitedvln: the data pipeline for UnitedVLN-style VLN-CE agents.
+//!
+//! Stages read one dataset and write one, as Parquet parts under an output root; see the
+//! README for the stages, datasets and conventions.
+
+pub mod dataset;
+pub mod geometry;
+pub mod inspect;
+pub mod pipeline;
+pub mod progress;
+pub mod sim;
+pub mod stages;

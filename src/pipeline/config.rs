@@ -1,0 +1,287 @@
+//! The pipeline TOML: output root, stages, shards, threads, and each stage's parameters.
+//! Unknown keys are errors; values are checked with messages that name the key.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+
+use crate::geometry::Intrinsics;
+use crate::sim::{EpisodeParams, HouseParams, Rig};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StageName {
+    Episodes,
+    Simulate,
+    Project,
+}
+
+impl StageName {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            StageName::Episodes => "episodes",
+            StageName::Simulate => "simulate",
+            StageName::Project => "project",
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PipelineConfig {
+    pub pipeline: PipelineSection,
+    #[serde(default)]
+    pub camera: CameraConfig,
+    #[serde(default)]
+    pub simulator: SimulatorConfig,
+    #[serde(default)]
+    pub project: ProjectConfig,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PipelineSection {
+    pub name: String,
+    /// Output root; `--out` overrides it. Relative paths are taken from the working directory.
+    pub out: PathBuf,
+    pub stages: Vec<StageName>,
+    /// Number of shards every dataset is split into.
+    #[serde(default = "one")]
+    pub shards: i64,
+    /// Worker threads; 0 = RAYON_NUM_THREADS or all cores.
+    #[serde(default)]
+    pub threads: i64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CameraConfig {
+    pub width: i64,
+    pub height: i64,
+    pub hfov_deg: f64,
+    pub views: i64,
+    /// Camera height above the agent's floor position, metres.
+    pub camera_height: f64,
+    /// Depth beyond this reads 0 (no measurement), metres.
+    pub max_depth: f64,
+}
+
+impl Default for CameraConfig {
+    fn default() -> Self {
+        CameraConfig {
+            width: 224,
+            height: 224,
+            hfov_deg: 90.0,
+            views: 12,
+            camera_height: 1.25,
+            max_depth: 10.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimulatorConfig {
+    pub seed: u64,
+    pub scenes: i64,
+    pub episodes_per_scene: i64,
+    pub max_steps: i64,
+    pub split: String,
+    pub rooms_min: i64,
+    pub rooms_max: i64,
+    pub furniture_min: i64,
+    pub furniture_max: i64,
+    pub agent_radius: f64,
+    pub nav_cell: f64,
+    pub goal_radius: f64,
+    pub candidate_min: f64,
+    pub candidate_max: f64,
+}
+
+impl Default for SimulatorConfig {
+    fn default() -> Self {
+        SimulatorConfig {
+            seed: 0,
+            scenes: 2,
+            episodes_per_scene: 3,
+            max_steps: 10,
+            split: "train".into(),
+            rooms_min: 3,
+            rooms_max: 5,
+            furniture_min: 2,
+            furniture_max: 4,
+            agent_radius: 0.18,
+            nav_cell: 0.1,
+            goal_radius: 3.0,
+            candidate_min: 0.25,
+            candidate_max: 3.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ProjectConfig {
+    /// Voxel edge in metres for downsampling each step's points; 0 keeps every point.
+    pub voxel_size: f64,
+}
+
+impl Default for ProjectConfig {
+    fn default() -> Self {
+        ProjectConfig { voxel_size: 0.0 }
+    }
+}
+
+fn one() -> i64 {
+    1
+}
+
+impl PipelineConfig {
+    /// Reads and checks a pipeline file; errors name the file and the key.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading pipeline {}", path.display()))?;
+        Self::parse(&text, &path.display().to_string())
+    }
+
+    pub fn parse(text: &str, origin: &str) -> Result<Self> {
+        let cfg: PipelineConfig =
+            toml::from_str(text).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
+        cfg.validate()
+            .map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
+        Ok(cfg)
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        fn positive(key: &str, v: i64) -> Result<()> {
+            if v <= 0 {
+                bail!("{key} must be a positive integer (got {v})");
+            }
+            if v > u32::MAX as i64 {
+                bail!("{key} is too large (got {v})");
+            }
+            Ok(())
+        }
+        fn positive_f(key: &str, v: f64) -> Result<()> {
+            if !(v.is_finite() && v > 0.0) {
+                bail!("{key} must be a positive number (got {v})");
+            }
+            Ok(())
+        }
+        if self.pipeline.stages.is_empty() {
+            bail!("pipeline.stages is empty: name at least one stage");
+        }
+        positive("pipeline.shards", self.pipeline.shards)?;
+        if self.pipeline.threads < 0 {
+            bail!(
+                "pipeline.threads must be 0 (all cores) or positive (got {})",
+                self.pipeline.threads
+            );
+        }
+        let c = &self.camera;
+        positive("camera.width", c.width)?;
+        positive("camera.height", c.height)?;
+        if c.width > 8192 || c.height > 8192 {
+            bail!(
+                "camera.width and camera.height must be at most 8192 (got {}x{})",
+                c.width,
+                c.height
+            );
+        }
+        if !(c.hfov_deg.is_finite() && c.hfov_deg > 0.0 && c.hfov_deg < 180.0) {
+            bail!(
+                "camera.hfov_deg must be in (0, 180) degrees (got {})",
+                c.hfov_deg
+            );
+        }
+        positive("camera.views", c.views)?;
+        positive_f("camera.camera_height", c.camera_height)?;
+        positive_f("camera.max_depth", c.max_depth)?;
+        let s = &self.simulator;
+        positive("simulator.scenes", s.scenes)?;
+        positive("simulator.episodes_per_scene", s.episodes_per_scene)?;
+        if s.max_steps < 2 {
+            bail!(
+                "simulator.max_steps must be at least 2 (got {})",
+                s.max_steps
+            );
+        }
+        positive("simulator.rooms_min", s.rooms_min)?;
+        if s.rooms_min < 2 {
+            bail!(
+                "simulator.rooms_min must be at least 2: episodes cross rooms (got {})",
+                s.rooms_min
+            );
+        }
+        if s.rooms_max < s.rooms_min || s.rooms_max > 8 {
+            bail!(
+                "simulator.rooms_max must be in [rooms_min, 8] (got {})",
+                s.rooms_max
+            );
+        }
+        if s.furniture_min < 0 || s.furniture_max < s.furniture_min || s.furniture_max > 8 {
+            bail!("simulator.furniture_min/furniture_max must satisfy 0 <= min <= max <= 8 (got {}, {})", s.furniture_min, s.furniture_max);
+        }
+        positive_f("simulator.agent_radius", s.agent_radius)?;
+        positive_f("simulator.nav_cell", s.nav_cell)?;
+        positive_f("simulator.goal_radius", s.goal_radius)?;
+        positive_f("simulator.candidate_min", s.candidate_min)?;
+        if !(s.candidate_max.is_finite() && s.candidate_max > s.candidate_min) {
+            bail!(
+                "simulator.candidate_max must exceed simulator.candidate_min (got {})",
+                s.candidate_max
+            );
+        }
+        if s.split.is_empty() {
+            bail!("simulator.split must not be empty");
+        }
+        if !(self.project.voxel_size.is_finite() && self.project.voxel_size >= 0.0) {
+            bail!(
+                "project.voxel_size must be 0 (off) or a positive number of metres (got {})",
+                self.project.voxel_size
+            );
+        }
+        Ok(())
+    }
+
+    pub fn shards(&self) -> u32 {
+        self.pipeline.shards as u32
+    }
+
+    pub fn intrinsics(&self) -> Intrinsics {
+        Intrinsics::from_hfov(
+            self.camera.width as u32,
+            self.camera.height as u32,
+            self.camera.hfov_deg,
+        )
+    }
+
+    pub fn rig(&self) -> Rig {
+        Rig {
+            intrinsics: self.intrinsics(),
+            views: self.camera.views as u32,
+            camera_height: self.camera.camera_height,
+            max_depth: self.camera.max_depth,
+        }
+    }
+
+    pub fn house_params(&self) -> HouseParams {
+        let s = &self.simulator;
+        HouseParams {
+            rooms_min: s.rooms_min as u32,
+            rooms_max: s.rooms_max as u32,
+            furniture_min: s.furniture_min as u32,
+            furniture_max: s.furniture_max as u32,
+            nav_cell: s.nav_cell,
+            agent_radius: s.agent_radius,
+        }
+    }
+
+    pub fn episode_params(&self) -> EpisodeParams {
+        EpisodeParams {
+            max_steps: self.simulator.max_steps as u32,
+            ..EpisodeParams::default()
+        }
+    }
+}

@@ -1,0 +1,218 @@
+//! The pipeline runner: which stages run, over which shards, and which parts are already
+//! up to date.
+
+pub mod config;
+pub mod manifest;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{anyhow, bail, Context, Result};
+use sha2::{Digest, Sha256};
+
+pub use config::{PipelineConfig, StageName};
+use manifest::{record_part, Manifest, PartEntry};
+
+use crate::dataset::{self, part_name, part_path, PartInfo};
+
+/// Everything a stage needs to produce one shard of its output.
+pub struct ShardContext<'a> {
+    pub config: &'a PipelineConfig,
+    pub root: &'a Path,
+    pub shard: u32,
+    pub shards: u32,
+    /// The input part, for stages that read a dataset.
+    pub input: Option<PathBuf>,
+    /// Where the output part goes; the stage writes it through [`dataset::PartWriter`].
+    pub output: PathBuf,
+}
+
+/// What a stage reports about a part it wrote.
+pub struct ShardOutput {
+    pub info: PartInfo,
+    pub stats: BTreeMap<String, u64>,
+}
+
+/// A stage reads one dataset (or none) and writes one.
+pub trait Stage: Sync {
+    fn name(&self) -> StageName;
+    fn input(&self) -> Option<&'static str>;
+    fn output(&self) -> &'static str;
+    /// The configuration this stage's output depends on (hashed into the manifest).
+    fn config(&self, cfg: &PipelineConfig) -> serde_json::Value;
+    fn run_shard(&self, ctx: &ShardContext) -> Result<ShardOutput>;
+}
+
+/// How `run` was asked to behave.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    pub force: bool,
+    /// Run only this shard of `n`; `n` overrides the pipeline's shard count.
+    pub shard: Option<(u32, u32)>,
+}
+
+/// What happened to one part.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum PartOutcome {
+    Written,
+    Skipped,
+}
+
+/// Parses `i/n` (0-based i).
+pub fn parse_shard(s: &str) -> Result<(u32, u32)> {
+    let (i, n) = s
+        .split_once('/')
+        .ok_or_else(|| anyhow!("--shard wants i/n (e.g. 0/8), got '{s}'"))?;
+    let i: u32 = i
+        .trim()
+        .parse()
+        .map_err(|_| anyhow!("--shard: '{i}' is not a shard index"))?;
+    let n: u32 = n
+        .trim()
+        .parse()
+        .map_err(|_| anyhow!("--shard: '{n}' is not a shard count"))?;
+    if n == 0 || i >= n {
+        bail!("--shard {i}/{n}: the index must be in 0..{n}");
+    }
+    Ok((i, n))
+}
+
+/// The shard an episode belongs to: the first 8 bytes of sha256(episode_id), modulo n.
+/// It depends on the id alone, so adding episodes never moves existing ones.
+pub fn shard_of(episode_id: &str, shards: u32) -> u32 {
+    let h = Sha256::digest(episode_id.as_bytes());
+    let v = u64::from_be_bytes(h[..8].try_into().expect("8 bytes"));
+    (v % shards as u64) as u32
+}
+
+fn config_hash(stage: &dyn Stage, cfg: &PipelineConfig) -> String {
+    let v = serde_json::json!({
+        "stage": stage.name().as_str(),
+        "tool_version": env!("CARGO_PKG_VERSION"),
+        "schema_version": dataset::spec(stage.output()).map(|s| s.version).unwrap_or(0),
+        "config": stage.config(cfg),
+    });
+    hex::encode(Sha256::digest(v.to_string().as_bytes()))
+}
+
+/// Runs one stage over the selected shards.
+pub fn run_stage(
+    stage: &dyn Stage,
+    cfg: &PipelineConfig,
+    root: &Path,
+    opts: &RunOptions,
+) -> Result<Vec<PartOutcome>> {
+    let shards = opts.shard.map_or(cfg.shards(), |(_, n)| n);
+    let selected: Vec<u32> = match opts.shard {
+        Some((i, _)) => vec![i],
+        None => (0..shards).collect(),
+    };
+    let out_dir = root.join(stage.output());
+    let hash = config_hash(stage, cfg);
+    let spec = dataset::spec(stage.output())?;
+    let template = Manifest {
+        dataset: stage.output().to_string(),
+        stage: stage.name().as_str().to_string(),
+        schema_version: spec.version,
+        tool_version: env!("CARGO_PKG_VERSION").to_string(),
+        shards,
+        config: stage.config(cfg),
+        input: stage.input().map(String::from),
+        parts: BTreeMap::new(),
+    };
+    let mut outcomes = Vec::new();
+    for shard in selected {
+        let (input, fingerprint) = match stage.input() {
+            None => (None, "none".to_string()),
+            Some(name) => {
+                let dir = root.join(name);
+                let m = Manifest::read(&dir)?.ok_or_else(|| {
+                    anyhow!(
+                        "stage {}: input dataset {} has no manifest at {} (run its stage first)",
+                        stage.name().as_str(),
+                        name,
+                        dir.display()
+                    )
+                })?;
+                let entry = m.part(shard, shards).ok_or_else(|| {
+                    anyhow!(
+                        "stage {}: input dataset {} has no part {} (run its stage with the same shard count first)",
+                        stage.name().as_str(),
+                        name,
+                        part_name(shard, shards)
+                    )
+                })?;
+                let path = part_path(root, name, shard, shards);
+                if !path.exists() {
+                    bail!(
+                        "stage {}: {} is listed in {}'s manifest but missing",
+                        stage.name().as_str(),
+                        path.display(),
+                        name
+                    );
+                }
+                (Some(path), entry.info.sha256.clone())
+            }
+        };
+        let output = part_path(root, stage.output(), shard, shards);
+        let label = format!("{} {}/{}", stage.name().as_str(), shard, shards);
+        if !opts.force {
+            if let Some(m) = Manifest::read(&out_dir)? {
+                if let Some(e) = m.part(shard, shards) {
+                    let size_ok = std::fs::metadata(&output)
+                        .map(|md| md.len() == e.info.bytes)
+                        .unwrap_or(false);
+                    if e.config_hash == hash && e.input_fingerprint == fingerprint && size_ok {
+                        tracing::info!("{label}: up to date, skipped ({} rows)", e.info.rows);
+                        outcomes.push(PartOutcome::Skipped);
+                        continue;
+                    }
+                }
+            }
+        }
+        let started = std::time::Instant::now();
+        let ctx = ShardContext {
+            config: cfg,
+            root,
+            shard,
+            shards,
+            input,
+            output: output.clone(),
+        };
+        let out = stage
+            .run_shard(&ctx)
+            .with_context(|| format!("stage {} shard {shard}/{shards}", stage.name().as_str()))?;
+        tracing::info!(
+            "{label}: wrote {} ({} rows, {:.1} MiB) in {:.1} s",
+            output.display(),
+            out.info.rows,
+            out.info.bytes as f64 / (1 << 20) as f64,
+            started.elapsed().as_secs_f64()
+        );
+        let entry = PartEntry {
+            shard,
+            shards,
+            config_hash: hash.clone(),
+            input_fingerprint: fingerprint,
+            info: out.info,
+            stats: out.stats,
+        };
+        record_part(&out_dir, &template, part_name(shard, shards), entry)?;
+        outcomes.push(PartOutcome::Written);
+    }
+    Ok(outcomes)
+}
+
+/// Runs the pipeline's stages in order.
+pub fn run_pipeline(
+    cfg: &PipelineConfig,
+    root: &Path,
+    opts: &RunOptions,
+) -> Result<Vec<(StageName, Vec<PartOutcome>)>> {
+    let mut all = Vec::new();
+    for &name in &cfg.pipeline.stages {
+        let stage = crate::stages::stage(name);
+        all.push((name, run_stage(stage, cfg, root, opts)?));
+    }
+    Ok(all)
+}
