@@ -209,6 +209,14 @@ pub struct Hit {
     pub object: usize,
 }
 
+impl Node {
+    fn bounds(&self) -> &Aabb {
+        match self {
+            Node::Leaf { bounds, .. } | Node::Inner { bounds, .. } => bounds,
+        }
+    }
+}
+
 #[derive(Debug, Clone)]
 enum Node {
     Leaf {
@@ -234,7 +242,7 @@ pub struct Scene {
     nodes: Vec<Node>,
 }
 
-const LEAF_SIZE: usize = 4;
+const LEAF_SIZE: usize = 2;
 
 impl Scene {
     /// Shaded colour and hit parameter of a ray, or None when it leaves the scene.
@@ -273,28 +281,50 @@ impl Scene {
         }
     }
 
+    /// The same answer as [`Scene::intersect`] by testing every object: the reference the
+    /// BVH is checked and benchmarked against.
+    pub fn intersect_linear(
+        &self,
+        o: [f64; 3],
+        d: [f64; 3],
+        t_min: f64,
+        t_max: f64,
+    ) -> Option<Hit> {
+        let mut best: Option<Hit> = None;
+        let mut limit = t_max;
+        for (idx, obj) in self.objects.iter().enumerate() {
+            if let Some((t, normal)) = obj.shape.intersect(o, d, t_min, limit) {
+                limit = t;
+                best = Some(Hit {
+                    t,
+                    normal,
+                    object: idx,
+                });
+            }
+        }
+        best
+    }
+
     /// Nearest hit along `o + t d` with t in (t_min, t_max).
     pub fn intersect(&self, o: [f64; 3], d: [f64; 3], t_min: f64, t_max: f64) -> Option<Hit> {
         if self.nodes.is_empty() {
             return None;
         }
         let inv = [1.0 / d[0], 1.0 / d[1], 1.0 / d[2]];
+        self.nodes[0].bounds().hit(&o, &inv, t_max)?;
         let mut best: Option<Hit> = None;
         let mut limit = t_max;
-        let mut stack = [0usize; 64];
+        // (node, entry parameter): a node whose box is entered past the best hit is skipped.
+        let mut stack = [(0usize, 0.0f64); 64];
         let mut sp = 1;
         while sp > 0 {
             sp -= 1;
-            let node = &self.nodes[stack[sp]];
-            match *node {
-                Node::Leaf {
-                    bounds,
-                    first,
-                    count,
-                } => {
-                    if bounds.hit(&o, &inv, limit).is_none() {
-                        continue;
-                    }
+            let (node, entry) = stack[sp];
+            if entry > limit {
+                continue;
+            }
+            match self.nodes[node] {
+                Node::Leaf { first, count, .. } => {
                     for &idx in &self.order[first..first + count] {
                         if let Some((t, normal)) =
                             self.objects[idx].shape.intersect(o, d, t_min, limit)
@@ -308,17 +338,32 @@ impl Scene {
                         }
                     }
                 }
-                Node::Inner {
-                    bounds,
-                    left,
-                    right,
-                } => {
-                    if bounds.hit(&o, &inv, limit).is_none() {
-                        continue;
+                Node::Inner { left, right, .. } => {
+                    // Visit the nearer child first so the far one is often culled by `limit`;
+                    // a child is pushed only if its box is entered before the current hit.
+                    let tl = self.nodes[left].bounds().hit(&o, &inv, limit);
+                    let tr = self.nodes[right].bounds().hit(&o, &inv, limit);
+                    match (tl, tr) {
+                        (Some(a), Some(b)) => {
+                            let (near, far) = if a <= b {
+                                ((left, a), (right, b))
+                            } else {
+                                ((right, b), (left, a))
+                            };
+                            stack[sp] = far;
+                            stack[sp + 1] = near;
+                            sp += 2;
+                        }
+                        (Some(a), None) => {
+                            stack[sp] = (left, a);
+                            sp += 1;
+                        }
+                        (None, Some(b)) => {
+                            stack[sp] = (right, b);
+                            sp += 1;
+                        }
+                        (None, None) => {}
                     }
-                    stack[sp] = right;
-                    stack[sp + 1] = left;
-                    sp += 2;
                 }
             }
         }
@@ -429,16 +474,9 @@ mod tests {
                 -0.3 - 0.2 * (a * 3.0).sin(),
                 0.9 + 0.3 * a.sin(),
             ];
-            let fast = scene.intersect(o, d, 1e-9, 100.0).map(|h| (h.t, h.object));
-            let mut slow: Option<(f64, usize)> = None;
-            for (idx, obj) in objects.iter().enumerate() {
-                if let Some((t, _)) = obj.shape.intersect(o, d, 1e-9, 100.0) {
-                    if slow.is_none_or(|(bt, _)| t < bt) {
-                        slow = Some((t, idx));
-                    }
-                }
-            }
-            assert_eq!(fast.map(|x| x.0), slow.map(|x| x.0), "ray {k}");
+            let fast = scene.intersect(o, d, 1e-9, 100.0).map(|h| h.t);
+            let slow = scene.intersect_linear(o, d, 1e-9, 100.0).map(|h| h.t);
+            assert_eq!(fast, slow, "ray {k}");
         }
     }
 

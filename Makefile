@@ -1,0 +1,22 @@
+# The two set-up commands of the README: `make shards` and `make test`.
+CARGO ?= cargo
+BIN := target/release/unitedvln
+
+.PHONY: shards test bench clean build
+
+build:
+	$(CARGO) build --release --locked
+
+# Runs the default pipeline on the embedded simulator into out/default.
+shards: build
+	$(BIN) run pipelines/default.toml
+
+# Tests run in release: the ray caster and projection are exercised over whole images.
+test:
+	$(CARGO) test --release --locked
+
+bench:
+	$(CARGO) bench --locked --bench simulator
+
+clean:
+	rm -rf out
