@@ -8,5 +8,6 @@ pub mod geometry;
 pub mod inspect;
 pub mod pipeline;
 pub mod progress;
+pub mod render;
 pub mod sim;
 pub mod stages;

@@ -1,0 +1,3 @@
+//! Renderers of future views: Gaussian splatting (and, later, volume rendering).
+
+pub mod splat;

@@ -1,0 +1,497 @@
+//! Gaussian splatting with gsplat 1.5.3's forward semantics, on the CPU.
+//!
+//! The work is split into the stages a GPU port mirrors kernel by kernel (and the WGSL
+//! shaders use the same names): [`project`] (world → camera, EWA projection, culling),
+//! [`bin_tiles`] (tile intersections: count, prefix sum, emit (tile, depth, id) pairs),
+//! sorting the pairs, [`tile_ranges`], and [`rasterize`] (front-to-back compositing per
+//! 16×16 tile). All arithmetic is f32, in the order of gsplat's CUDA kernels.
+
+use rayon::prelude::*;
+
+/// Alpha below which a Gaussian is skipped at a pixel, and opacity below which it is
+/// dropped (gsplat's ALPHA_THRESHOLD).
+pub const ALPHA_THRESHOLD: f32 = 1.0 / 255.0;
+/// Compositing stops before the Gaussian that would bring transmittance to this or below.
+pub const TRANSMITTANCE_MIN: f32 = 1e-4;
+pub const TILE_SIZE: u32 = 16;
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct SplatSettings {
+    /// Upper bound of a Gaussian's alpha at a pixel: 0.999 as in gsplat 1.5.3; 0.99
+    /// reproduces the Inria 3DGS code.
+    pub alpha_max: f32,
+    /// Added to both diagonal entries of every 2D covariance (low-pass filter).
+    pub eps2d: f32,
+    pub near_plane: f32,
+    pub far_plane: f32,
+    /// Per-channel background; empty = zeros.
+    pub background: Vec<f32>,
+}
+
+impl Default for SplatSettings {
+    fn default() -> Self {
+        SplatSettings {
+            alpha_max: 0.999,
+            eps2d: 0.3,
+            near_plane: 0.01,
+            far_plane: 1e10,
+            background: Vec::new(),
+        }
+    }
+}
+
+/// Gaussians with `channels` features each (3 for colour, D for feature Gaussians).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Gaussians {
+    pub means: Vec<[f32; 3]>,
+    /// Rotation quaternions (w, x, y, z); normalised before use.
+    pub quats: Vec<[f32; 4]>,
+    /// Linear scales (standard deviations along the rotated axes).
+    pub scales: Vec<[f32; 3]>,
+    pub opacities: Vec<f32>,
+    /// Row-major N × channels.
+    pub features: Vec<f32>,
+    pub channels: usize,
+}
+
+impl Gaussians {
+    pub fn len(&self) -> usize {
+        self.means.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.means.is_empty()
+    }
+}
+
+/// A pinhole camera as the renderer takes it: world-to-camera (OpenCV) rotation and
+/// translation, intrinsics and image size.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SplatCamera {
+    /// Row-major world-to-camera rotation.
+    pub rotation: [[f32; 3]; 3],
+    pub translation: [f32; 3],
+    pub fx: f32,
+    pub fy: f32,
+    pub cx: f32,
+    pub cy: f32,
+    pub width: u32,
+    pub height: u32,
+}
+
+impl SplatCamera {
+    /// From a camera-to-world pose and intrinsics (inverted in f64, then rounded to f32).
+    pub fn from_pose(pose: &crate::geometry::Pose, intr: &crate::geometry::Intrinsics) -> Self {
+        let r = pose.rotation.inverse();
+        let t = -(r * pose.translation);
+        let m = r.matrix();
+        SplatCamera {
+            rotation: [0, 1, 2].map(|i| [0, 1, 2].map(|j| m[(i, j)] as f32)),
+            translation: [t.x as f32, t.y as f32, t.z as f32],
+            fx: intr.fx as f32,
+            fy: intr.fy as f32,
+            cx: intr.cx as f32,
+            cy: intr.cy as f32,
+            width: intr.width,
+            height: intr.height,
+        }
+    }
+
+    pub fn tiles(&self) -> (u32, u32) {
+        (
+            self.width.div_ceil(TILE_SIZE),
+            self.height.div_ceil(TILE_SIZE),
+        )
+    }
+}
+
+/// One Gaussian projected into one camera. `radius == [0, 0]` means culled.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Projected {
+    pub mean2d: [f32; 2],
+    /// Upper triangle of the inverse 2D covariance: (a, b, c) with σ = ½(a dx² + c dy²) + b dx dy.
+    pub conic: [f32; 3],
+    pub depth: f32,
+    pub radius: [i32; 2],
+}
+
+fn quat_to_rotmat(q: [f32; 4]) -> [[f32; 3]; 3] {
+    let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
+    let (w, x, y, z) = (q[0] / n, q[1] / n, q[2] / n, q[3] / n);
+    let (x2, y2, z2) = (x * x, y * y, z * z);
+    let (xy, xz, yz, wx, wy, wz) = (x * y, x * z, y * z, w * x, w * y, w * z);
+    [
+        [1.0 - 2.0 * (y2 + z2), 2.0 * (xy - wz), 2.0 * (xz + wy)],
+        [2.0 * (xy + wz), 1.0 - 2.0 * (x2 + z2), 2.0 * (yz - wx)],
+        [2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (x2 + y2)],
+    ]
+}
+
+fn mat_mul(a: &[[f32; 3]; 3], b: &[[f32; 3]; 3]) -> [[f32; 3]; 3] {
+    let mut out = [[0.0f32; 3]; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            out[i][j] = a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j];
+        }
+    }
+    out
+}
+
+fn transpose(a: &[[f32; 3]; 3]) -> [[f32; 3]; 3] {
+    [0, 1, 2].map(|i| [0, 1, 2].map(|j| a[j][i]))
+}
+
+/// Σ = R S Sᵀ Rᵀ from a quaternion and linear scales.
+pub fn quat_scale_to_covar(q: [f32; 4], s: [f32; 3]) -> [[f32; 3]; 3] {
+    let r = quat_to_rotmat(q);
+    let m = [0, 1, 2].map(|i| [0, 1, 2].map(|j| r[i][j] * s[j]));
+    mat_mul(&m, &transpose(&m))
+}
+
+/// Projects one Gaussian (gsplat's `projection_ewa_3dgs_fused_fwd_kernel`, pinhole).
+pub fn project_gaussian(
+    mean: [f32; 3],
+    quat: [f32; 4],
+    scale: [f32; 3],
+    opacity: f32,
+    cam: &SplatCamera,
+    settings: &SplatSettings,
+) -> Projected {
+    let culled = Projected::default();
+    let r = &cam.rotation;
+    let t = cam.translation;
+    let mc = [0, 1, 2].map(|i| r[i][0] * mean[0] + r[i][1] * mean[1] + r[i][2] * mean[2] + t[i]);
+    if mc[2] < settings.near_plane || mc[2] > settings.far_plane {
+        return culled;
+    }
+    let covar = quat_scale_to_covar(quat, scale);
+    let covar_c = mat_mul(&mat_mul(r, &covar), &transpose(r));
+
+    // Perspective projection; the Jacobian uses x/z, y/z clamped to 1.3 × the half-FOV
+    // tangent (beyond the image), the projected centre does not.
+    let (w, h) = (cam.width as f32, cam.height as f32);
+    let (fx, fy, cx, cy) = (cam.fx, cam.fy, cam.cx, cam.cy);
+    let tan_fovx = 0.5 * w / fx;
+    let tan_fovy = 0.5 * h / fy;
+    let lim_x_pos = (w - cx) / fx + 0.3 * tan_fovx;
+    let lim_x_neg = cx / fx + 0.3 * tan_fovx;
+    let lim_y_pos = (h - cy) / fy + 0.3 * tan_fovy;
+    let lim_y_neg = cy / fy + 0.3 * tan_fovy;
+    let (x, y, z) = (mc[0], mc[1], mc[2]);
+    let rz = 1.0 / z;
+    let rz2 = rz * rz;
+    let tx = z * lim_x_pos.min((-lim_x_neg).max(x * rz));
+    let ty = z * lim_y_pos.min((-lim_y_neg).max(y * rz));
+    // J is 2×3: [[fx/z, 0, -fx tx/z²], [0, fy/z, -fy ty/z²]].
+    let j = [
+        [fx * rz, 0.0, -fx * tx * rz2],
+        [0.0, fy * rz, -fy * ty * rz2],
+    ];
+    let mut jc = [[0.0f32; 3]; 2];
+    for a in 0..2 {
+        for b in 0..3 {
+            jc[a][b] = j[a][0] * covar_c[0][b] + j[a][1] * covar_c[1][b] + j[a][2] * covar_c[2][b];
+        }
+    }
+    let mut cov2d = [[0.0f32; 2]; 2];
+    for a in 0..2 {
+        for b in 0..2 {
+            cov2d[a][b] = jc[a][0] * j[b][0] + jc[a][1] * j[b][1] + jc[a][2] * j[b][2];
+        }
+    }
+    let mean2d = [fx * x * rz + cx, fy * y * rz + cy];
+
+    // Low-pass filter, then the conic.
+    cov2d[0][0] += settings.eps2d;
+    cov2d[1][1] += settings.eps2d;
+    let det = cov2d[0][0] * cov2d[1][1] - cov2d[0][1] * cov2d[1][0];
+    if det <= 0.0 {
+        return culled;
+    }
+    let inv_det = 1.0 / det;
+    let conic = [
+        cov2d[1][1] * inv_det,
+        -cov2d[0][1] * inv_det,
+        cov2d[0][0] * inv_det,
+    ];
+
+    // Opacity-aware extent (https://arxiv.org/pdf/2402.00525, B.2).
+    if opacity < ALPHA_THRESHOLD {
+        return culled;
+    }
+    let extend = 3.33f32.min((2.0 * (opacity / ALPHA_THRESHOLD).ln()).sqrt());
+    let radius_x = (extend * cov2d[0][0].sqrt()).ceil();
+    let radius_y = (extend * cov2d[1][1].sqrt()).ceil();
+    if radius_x <= 0.0 && radius_y <= 0.0 {
+        return culled;
+    }
+    if mean2d[0] + radius_x <= 0.0
+        || mean2d[0] - radius_x >= w
+        || mean2d[1] + radius_y <= 0.0
+        || mean2d[1] - radius_y >= h
+    {
+        return culled;
+    }
+    Projected {
+        mean2d,
+        conic,
+        depth: z,
+        radius: [radius_x as i32, radius_y as i32],
+    }
+}
+
+/// Stage 1: every Gaussian into one camera.
+pub fn project(g: &Gaussians, cam: &SplatCamera, settings: &SplatSettings) -> Vec<Projected> {
+    (0..g.len())
+        .into_par_iter()
+        .with_min_len(1024)
+        .map(|i| {
+            project_gaussian(
+                g.means[i],
+                g.quats[i],
+                g.scales[i],
+                g.opacities[i],
+                cam,
+                settings,
+            )
+        })
+        .collect()
+}
+
+/// Tile rectangle [min, max) a projected Gaussian touches (gsplat's `isect_tiles`).
+pub fn tile_bounds(p: &Projected, cam: &SplatCamera) -> ([u32; 2], [u32; 2]) {
+    let (tw, th) = cam.tiles();
+    let ts = TILE_SIZE as f32;
+    let (tx, ty) = (p.mean2d[0] / ts, p.mean2d[1] / ts);
+    let (rx, ry) = (p.radius[0] as f32 / ts, p.radius[1] as f32 / ts);
+    let clamp = |v: f32, hi: u32| -> u32 { (v.max(0.0) as u32).min(hi) };
+    (
+        [clamp((tx - rx).floor(), tw), clamp((ty - ry).floor(), th)],
+        [clamp((tx + rx).ceil(), tw), clamp((ty + ry).ceil(), th)],
+    )
+}
+
+/// A (tile, Gaussian) intersection with its sort key.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub struct Intersection {
+    pub tile: u32,
+    /// The depth's f32 bits: positive floats order like their bit patterns.
+    pub depth_bits: u32,
+    pub gaussian: u32,
+}
+
+/// Stage 2: count tiles per Gaussian, prefix-sum the counts, emit the pairs.
+pub fn bin_tiles(projected: &[Projected], cam: &SplatCamera) -> Vec<Intersection> {
+    let (tw, _) = cam.tiles();
+    let counts: Vec<u32> = projected
+        .par_iter()
+        .with_min_len(1024)
+        .map(|p| {
+            if p.radius[0] <= 0 || p.radius[1] <= 0 {
+                return 0;
+            }
+            let (lo, hi) = tile_bounds(p, cam);
+            (hi[0] - lo[0]) * (hi[1] - lo[1])
+        })
+        .collect();
+    let mut offsets = Vec::with_capacity(counts.len() + 1);
+    let mut acc = 0usize;
+    offsets.push(0);
+    for &c in &counts {
+        acc += c as usize;
+        offsets.push(acc);
+    }
+    let mut pairs = vec![
+        Intersection {
+            tile: 0,
+            depth_bits: 0,
+            gaussian: 0
+        };
+        acc
+    ];
+    // Each Gaussian writes its own disjoint slice.
+    let mut slices: Vec<&mut [Intersection]> = Vec::with_capacity(counts.len());
+    let mut rest: &mut [Intersection] = &mut pairs;
+    for &c in &counts {
+        let (head, tail) = rest.split_at_mut(c as usize);
+        slices.push(head);
+        rest = tail;
+    }
+    slices
+        .into_par_iter()
+        .with_min_len(1024)
+        .enumerate()
+        .for_each(|(i, out)| {
+            if out.is_empty() {
+                return;
+            }
+            let p = &projected[i];
+            let (lo, hi) = tile_bounds(p, cam);
+            let mut k = 0;
+            for ty in lo[1]..hi[1] {
+                for tx in lo[0]..hi[0] {
+                    out[k] = Intersection {
+                        tile: ty * tw + tx,
+                        depth_bits: p.depth.to_bits(),
+                        gaussian: i as u32,
+                    };
+                    k += 1;
+                }
+            }
+        });
+    pairs
+}
+
+/// Stage 3: sort by (tile, depth); equal depths keep Gaussian order (the key includes the
+/// index, which is what gsplat's stable radix sort over index-ordered pairs gives).
+pub fn sort_intersections(pairs: &mut [Intersection]) {
+    pairs.par_sort_unstable();
+}
+
+/// Stage 4: the [start, end) range of each tile in the sorted pairs.
+pub fn tile_ranges(pairs: &[Intersection], n_tiles: u32) -> Vec<(u32, u32)> {
+    let mut ranges = vec![(0u32, 0u32); n_tiles as usize];
+    let mut k = 0usize;
+    for (t, r) in ranges.iter_mut().enumerate() {
+        let start = k;
+        while k < pairs.len() && pairs[k].tile == t as u32 {
+            k += 1;
+        }
+        *r = (start as u32, k as u32);
+    }
+    ranges
+}
+
+/// Rendered outputs of one view.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SplatImage {
+    pub width: u32,
+    pub height: u32,
+    pub channels: usize,
+    /// Row-major H × W × channels: Σ c·α·T + T·background.
+    pub colour: Vec<f32>,
+    /// 1 − T.
+    pub alpha: Vec<f32>,
+    /// Expected depth Σ z·α·T / (1 − T); 0 where nothing was composited.
+    pub depth: Vec<f32>,
+}
+
+/// Stage 5: front-to-back compositing of every tile.
+pub fn rasterize(
+    g: &Gaussians,
+    projected: &[Projected],
+    pairs: &[Intersection],
+    ranges: &[(u32, u32)],
+    cam: &SplatCamera,
+    settings: &SplatSettings,
+) -> SplatImage {
+    let (w, h, ch) = (cam.width as usize, cam.height as usize, g.channels);
+    let (tw, _) = cam.tiles();
+    let ts = TILE_SIZE as usize;
+    let bg = |k: usize| settings.background.get(k).copied().unwrap_or(0.0);
+    let tiles: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)> = ranges
+        .par_iter()
+        .enumerate()
+        .map(|(t, &(start, end))| {
+            let (tx, ty) = (t % tw as usize, t / tw as usize);
+            let mut colour = vec![0f32; ts * ts * ch];
+            let mut alpha = vec![0f32; ts * ts];
+            let mut depth = vec![0f32; ts * ts];
+            let list = &pairs[start as usize..end as usize];
+            for ly in 0..ts {
+                for lx in 0..ts {
+                    let (i, j) = (ty * ts + ly, tx * ts + lx);
+                    if i >= h || j >= w {
+                        continue;
+                    }
+                    let (px, py) = (j as f32 + 0.5, i as f32 + 0.5);
+                    let l = ly * ts + lx;
+                    let out = &mut colour[l * ch..(l + 1) * ch];
+                    let mut t_acc = 1.0f32;
+                    let mut d_acc = 0.0f32;
+                    for isect in list {
+                        let gi = isect.gaussian as usize;
+                        let p = &projected[gi];
+                        let (dx, dy) = (p.mean2d[0] - px, p.mean2d[1] - py);
+                        let c = p.conic;
+                        let sigma = 0.5 * (c[0] * dx * dx + c[2] * dy * dy) + c[1] * dx * dy;
+                        let a = settings.alpha_max.min(g.opacities[gi] * (-sigma).exp());
+                        if sigma < 0.0 || a < ALPHA_THRESHOLD {
+                            continue;
+                        }
+                        let next_t = t_acc * (1.0 - a);
+                        if next_t <= TRANSMITTANCE_MIN {
+                            break;
+                        }
+                        // The weight once, reused for every channel.
+                        let vis = a * t_acc;
+                        let f = &g.features[gi * ch..(gi + 1) * ch];
+                        for k in 0..ch {
+                            out[k] += f[k] * vis;
+                        }
+                        d_acc += p.depth * vis;
+                        t_acc = next_t;
+                    }
+                    for (k, o) in out.iter_mut().enumerate() {
+                        *o += t_acc * bg(k);
+                    }
+                    alpha[l] = 1.0 - t_acc;
+                    depth[l] = if t_acc < 1.0 {
+                        d_acc / (1.0 - t_acc)
+                    } else {
+                        0.0
+                    };
+                }
+            }
+            (colour, alpha, depth)
+        })
+        .collect();
+    let mut img = SplatImage {
+        width: cam.width,
+        height: cam.height,
+        channels: ch,
+        colour: vec![0.0; w * h * ch],
+        alpha: vec![0.0; w * h],
+        depth: vec![0.0; w * h],
+    };
+    for (t, (colour, alpha, depth)) in tiles.into_iter().enumerate() {
+        let (tx, ty) = (t % tw as usize, t / tw as usize);
+        for ly in 0..ts {
+            let i = ty * ts + ly;
+            if i >= h {
+                break;
+            }
+            for lx in 0..ts {
+                let j = tx * ts + lx;
+                if j >= w {
+                    break;
+                }
+                let (l, p) = (ly * ts + lx, i * w + j);
+                img.alpha[p] = alpha[l];
+                img.depth[p] = depth[l];
+                img.colour[p * ch..(p + 1) * ch].copy_from_slice(&colour[l * ch..(l + 1) * ch]);
+            }
+        }
+    }
+    img
+}
+
+/// Renders one view through all stages.
+pub fn render_view(g: &Gaussians, cam: &SplatCamera, settings: &SplatSettings) -> SplatImage {
+    let projected = project(g, cam, settings);
+    let mut pairs = bin_tiles(&projected, cam);
+    sort_intersections(&mut pairs);
+    let (tw, th) = cam.tiles();
+    let ranges = tile_ranges(&pairs, tw * th);
+    rasterize(g, &projected, &pairs, &ranges, cam, settings)
+}
+
+/// Renders several views (a panorama) of the same Gaussians.
+pub fn render_views(
+    g: &Gaussians,
+    cams: &[SplatCamera],
+    settings: &SplatSettings,
+) -> Vec<SplatImage> {
+    cams.par_iter()
+        .map(|c| render_view(g, c, settings))
+        .collect()
+}
