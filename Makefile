@@ -17,6 +17,7 @@ test:
 
 bench:
 	$(CARGO) bench --locked --bench simulator
+	$(CARGO) bench --locked --bench splat
 
 clean:
 	rm -rf out

@@ -26,11 +26,8 @@ fn panorama_hits(scene: &Scene, rig: &Rig, pos: [f64; 3], heading: f64, linear: 
             for j in 0..intr.width {
                 let d = pose.rotation * intr.ray_direction(j as f64 + 0.5, i as f64 + 0.5);
                 let (o, d) = ([o.x, o.y, o.z], [d.x, d.y, d.z]);
-                let hit = if linear {
-                    scene.intersect_linear(o, d, 1e-6, 16.0)
-                } else {
-                    scene.intersect(o, d, 1e-6, 16.0)
-                };
+                let hit =
+                    if linear { scene.intersect_linear(o, d, 1e-6, 16.0) } else { scene.intersect(o, d, 1e-6, 16.0) };
                 if hit.is_some() {
                     hits += 1;
                 }
@@ -41,20 +38,13 @@ fn panorama_hits(scene: &Scene, rig: &Rig, pos: [f64; 3], heading: f64, linear: 
 }
 
 fn main() {
-    let text = std::fs::read_to_string(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/pipelines/default.toml"
-    ))
-    .unwrap();
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/pipelines/default.toml")).unwrap();
     let cfg = PipelineConfig::parse(&text, "pipelines/default.toml").unwrap();
     let rig = cfg.rig();
     let house = scene_house(&cfg, 0);
     let ep = plan_scene(&cfg, 0, &house).unwrap().remove(0).episode;
     let (pos, heading) = (ep.waypoints[0], ep.headings[0]);
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(1)
-        .build()
-        .unwrap();
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
     let runs = 7;
     let bvh: Vec<f64> = (0..runs)
         .map(|_| {

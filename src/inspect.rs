@@ -17,11 +17,7 @@ pub fn parts(dir: &Path) -> Result<Vec<PathBuf>> {
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| {
             p.extension().is_some_and(|e| e == "parquet")
-                && !p
-                    .file_name()
-                    .unwrap_or_default()
-                    .to_string_lossy()
-                    .starts_with('.')
+                && !p.file_name().unwrap_or_default().to_string_lossy().starts_with('.')
         })
         .collect();
     out.sort();
@@ -41,10 +37,7 @@ pub fn inspect(dir: &Path) -> Result<String> {
             .collect();
         subs.sort();
         if subs.is_empty() {
-            bail!(
-                "{} has no Parquet parts and no dataset directories",
-                dir.display()
-            );
+            bail!("{} has no Parquet parts and no dataset directories", dir.display());
         }
         let mut out = String::new();
         for s in subs {
@@ -58,11 +51,7 @@ pub fn inspect(dir: &Path) -> Result<String> {
 
 fn inspect_dataset(dir: &Path) -> Result<String> {
     let mut out = String::new();
-    let name = dir
-        .file_name()
-        .unwrap_or_default()
-        .to_string_lossy()
-        .to_string();
+    let name = dir.file_name().unwrap_or_default().to_string_lossy().to_string();
     let manifest = Manifest::read(dir)?;
     writeln!(out, "dataset {name} ({})", dir.display())?;
     if let Some(m) = &manifest {
@@ -76,21 +65,13 @@ fn inspect_dataset(dir: &Path) -> Result<String> {
             m.parts.len()
         )?;
     } else {
-        writeln!(
-            out,
-            "  no {} (not written by unitedvln, or not finished)",
-            crate::pipeline::manifest::MANIFEST
-        )?;
+        writeln!(out, "  no {} (not written by unitedvln, or not finished)", crate::pipeline::manifest::MANIFEST)?;
     }
     let spec = dataset::spec(&name).ok();
     let (mut rows, mut bytes) = (0u64, 0u64);
     let parts = parts(dir)?;
     let mut schema_text = String::new();
-    writeln!(
-        out,
-        "  {:<32} {:>12} {:>10} {:>12}  {}",
-        "part", "rows", "row groups", "bytes", "check"
-    )?;
+    writeln!(out, "  {:<32} {:>12} {:>10} {:>12}  {}", "part", "rows", "row groups", "bytes", "check")?;
     for p in &parts {
         let f = File::open(p).with_context(|| format!("opening {}", p.display()))?;
         let b = ParquetRecordBatchReaderBuilder::try_new(f)
@@ -105,15 +86,10 @@ fn inspect_dataset(dir: &Path) -> Result<String> {
             },
             None => "no schema for this name".to_string(),
         };
-        let recorded = manifest.as_ref().and_then(|m| {
-            m.parts
-                .get(&p.file_name().unwrap().to_string_lossy().to_string())
-        });
+        let recorded =
+            manifest.as_ref().and_then(|m| m.parts.get(&p.file_name().unwrap().to_string_lossy().to_string()));
         let check = match recorded {
-            Some(e) if e.info.bytes != size => format!(
-                "{check}; size differs from manifest ({} bytes)",
-                e.info.bytes
-            ),
+            Some(e) if e.info.bytes != size => format!("{check}; size differs from manifest ({} bytes)", e.info.bytes),
             Some(_) => check,
             None if manifest.is_some() => format!("{check}; not in manifest"),
             None => check,
@@ -141,12 +117,7 @@ fn inspect_dataset(dir: &Path) -> Result<String> {
             }
         }
     }
-    writeln!(
-        out,
-        "  total: {} parts, {rows} rows, {:.2} MiB",
-        parts.len(),
-        bytes as f64 / (1 << 20) as f64
-    )?;
+    writeln!(out, "  total: {} parts, {rows} rows, {:.2} MiB", parts.len(), bytes as f64 / (1 << 20) as f64)?;
     if let Some(m) = &manifest {
         let mut stats = std::collections::BTreeMap::<String, u64>::new();
         for e in m.parts.values() {

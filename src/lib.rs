@@ -4,10 +4,14 @@
 //! README for the stages, datasets and conventions.
 
 pub mod dataset;
+pub mod gaussians;
 pub mod geometry;
 pub mod inspect;
+pub mod metrics;
 pub mod pipeline;
 pub mod progress;
 pub mod render;
+pub mod report;
 pub mod sim;
 pub mod stages;
+pub mod stq;

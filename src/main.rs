@@ -10,11 +10,7 @@ use unitedvln::dataset;
 use unitedvln::pipeline::{self, PipelineConfig, RunOptions, StageName};
 
 #[derive(Parser)]
-#[command(
-    name = "unitedvln",
-    version,
-    about = "Data pipeline for UnitedVLN-style VLN-CE agents"
-)]
+#[command(name = "unitedvln", version, about = "Data pipeline for UnitedVLN-style VLN-CE agents")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -48,6 +44,49 @@ enum Command {
     Simulate(RunArgs),
     /// Stage `project`: project valid depth pixels to world points (trajectories → point_cloud).
     Project(RunArgs),
+    /// Stage `stq`: Search-Then-Query sampling of B_t (point_cloud + trajectories cameras → primitives).
+    Stq(RunArgs),
+    /// Stage `gaussians`: image Gaussians from the primitives (primitives → gaussians).
+    Gaussians(RunArgs),
+    /// Stage `render`: splat each step's Gaussians at its candidate waypoints, with ground truth (gaussians + trajectories → renders).
+    Render(RunArgs),
+    /// Stage `quality`: PSNR, SSIM, L1, depth error and coverage of every render (renders → quality).
+    Quality(RunArgs),
+    /// Render Gaussians (gaussians schema) at the cameras of a JSON file: PNGs and splat.parquet.
+    Splat {
+        #[arg(long)]
+        gaussians: PathBuf,
+        /// {"convention": "camera_to_world"|"world_to_camera", "frame": "opencv"|"habitat", "cameras": [...]}
+        #[arg(long)]
+        cameras: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Only this episode's Gaussians.
+        #[arg(long)]
+        episode: Option<String>,
+        /// Only this step's Gaussians.
+        #[arg(long)]
+        step: Option<u32>,
+        /// Alpha clamp (0.999 as gsplat; 0.99 as the Inria code).
+        #[arg(long, default_value_t = 0.999)]
+        alpha_max: f32,
+        /// Background colour as r,g,b in [0, 1].
+        #[arg(long, default_value = "0,0,0")]
+        background: String,
+    },
+    /// Tables of render quality over ROOT/quality (polars), and an optional gallery.
+    Report {
+        root: PathBuf,
+        /// How many of the worst views to list.
+        #[arg(long, default_value_t = 10)]
+        worst: usize,
+        /// Write PNGs of the best and worst views (ground truth | render) and an index.html here.
+        #[arg(long)]
+        gallery: Option<PathBuf>,
+        /// Views of each kind (best, worst) in the gallery.
+        #[arg(long, default_value_t = 8)]
+        gallery_views: usize,
+    },
     /// List, print or check dataset schemas.
     Schema {
         #[command(subcommand)]
@@ -95,21 +134,9 @@ fn run(args: &RunArgs, only: Option<StageName>) -> Result<()> {
             .context("starting the thread pool")?;
     }
     let root = args.out.clone().unwrap_or_else(|| cfg.pipeline.out.clone());
-    let shard = args
-        .shard
-        .as_deref()
-        .map(pipeline::parse_shard)
-        .transpose()?;
-    let opts = RunOptions {
-        force: args.force,
-        shard,
-    };
-    tracing::info!(
-        "pipeline {} → {} ({} threads)",
-        cfg.pipeline.name,
-        root.display(),
-        rayon::current_num_threads()
-    );
+    let shard = args.shard.as_deref().map(pipeline::parse_shard).transpose()?;
+    let opts = RunOptions { force: args.force, shard };
+    tracing::info!("pipeline {} → {} ({} threads)", cfg.pipeline.name, root.display(), rayon::current_num_threads());
     match only {
         Some(name) => {
             pipeline::run_stage(unitedvln::stages::stage(name), &cfg, &root, &opts)?;
@@ -139,11 +166,41 @@ fn validate(paths: &[PathBuf], dataset_name: Option<&str>) -> Result<()> {
             None => dataset_of(f)?,
         };
         dataset::validate_part(f, dataset::spec(&name)?)?;
-        println!(
-            "{}: ok ({name} schema v{})",
-            f.display(),
-            dataset::spec(&name)?.version
-        );
+        println!("{}: ok ({name} schema v{})", f.display(), dataset::spec(&name)?.version);
+    }
+    Ok(())
+}
+
+fn splat(
+    gaussians: &Path,
+    cameras: &Path,
+    out: &Path,
+    episode: Option<&str>,
+    step: Option<u32>,
+    alpha_max: f32,
+    background: &str,
+) -> Result<()> {
+    use unitedvln::render::splat::{self, files, SplatSettings};
+    let background: Vec<f32> = background
+        .split(',')
+        .map(|v| v.trim().parse::<f32>().map_err(|_| anyhow::anyhow!("--background: '{v}' is not a number")))
+        .collect::<Result<_>>()?;
+    if !(alpha_max > 0.0 && alpha_max < 1.0) {
+        bail!("--alpha-max must be in (0, 1)");
+    }
+    let g = files::load_gaussians(gaussians, episode, step)?;
+    let cams = files::load_cameras(cameras)?;
+    let settings = SplatSettings { alpha_max, background, ..SplatSettings::default() };
+    let t = std::time::Instant::now();
+    let images = splat::render_views(&g, &cams, &settings);
+    tracing::info!(
+        "rendered {} views of {} Gaussians in {:.1} ms",
+        images.len(),
+        g.len(),
+        t.elapsed().as_secs_f64() * 1e3
+    );
+    for p in files::write_outputs(out, &images)? {
+        println!("{}", p.display());
     }
     Ok(())
 }
@@ -156,18 +213,11 @@ fn dataset_of(f: &Path) -> Result<String> {
     if let Some(n) = b.schema().metadata().get(dataset::schema::META_DATASET) {
         return Ok(n.clone());
     }
-    let dir = f
-        .parent()
-        .and_then(|p| p.file_name())
-        .map(|s| s.to_string_lossy().to_string())
-        .unwrap_or_default();
+    let dir = f.parent().and_then(|p| p.file_name()).map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
     if dataset::spec(&dir).is_ok() {
         return Ok(dir);
     }
-    bail!(
-        "{}: cannot tell which dataset it belongs to; pass --dataset",
-        f.display()
-    )
+    bail!("{}: cannot tell which dataset it belongs to; pass --dataset", f.display())
 }
 
 fn main() -> ExitCode {
@@ -178,6 +228,10 @@ fn main() -> ExitCode {
         Command::Episodes(a) => run(a, Some(StageName::Episodes)),
         Command::Simulate(a) => run(a, Some(StageName::Simulate)),
         Command::Project(a) => run(a, Some(StageName::Project)),
+        Command::Stq(a) => run(a, Some(StageName::Stq)),
+        Command::Gaussians(a) => run(a, Some(StageName::Gaussians)),
+        Command::Render(a) => run(a, Some(StageName::Render)),
+        Command::Quality(a) => run(a, Some(StageName::Quality)),
         Command::Schema { action } => match action {
             SchemaAction::List => {
                 for s in dataset::schema::all() {
@@ -188,6 +242,19 @@ fn main() -> ExitCode {
             SchemaAction::Show { dataset: d } => dataset::spec(d).map(|s| print!("{}", s.source)),
             SchemaAction::Validate { paths, dataset: d } => validate(paths, d.as_deref()),
         },
+        Command::Splat { gaussians, cameras, out, episode, step, alpha_max, background } => {
+            splat(gaussians, cameras, out, episode.as_deref(), *step, *alpha_max, background)
+        }
+        Command::Report { root, worst, gallery, gallery_views } => {
+            unitedvln::report::report(root, *worst).and_then(|text| {
+                print!("{text}");
+                if let Some(dir) = gallery {
+                    let files = unitedvln::report::gallery(root, dir, *gallery_views)?;
+                    println!("gallery: {} files in {} (open index.html)", files.len(), dir.display());
+                }
+                Ok(())
+            })
+        }
         Command::Inspect { dir } => unitedvln::inspect::inspect(dir).map(|r| print!("{r}")),
     };
     match result {

@@ -33,14 +33,7 @@ impl Progress {
             b
         });
         let now = Instant::now();
-        Progress {
-            label,
-            total,
-            done: 0,
-            bar,
-            last_log: now,
-            started: now,
-        }
+        Progress { label, total, done: 0, bar, last_log: now, started: now }
     }
 
     pub fn inc(&mut self, n: u64) {

@@ -5,9 +5,7 @@ mod common;
 use unitedvln::pipeline::PipelineConfig;
 
 fn err(toml: &str) -> String {
-    PipelineConfig::parse(toml, "bad.toml")
-        .unwrap_err()
-        .to_string()
+    PipelineConfig::parse(toml, "bad.toml").unwrap_err().to_string()
 }
 
 #[test]
@@ -38,35 +36,25 @@ fn hfov_of_180_or_more_is_refused() {
         let e = err(&common::TINY.replace("hfov_deg = 90.0", &format!("hfov_deg = {v}")));
         assert!(e.contains("camera.hfov_deg"), "{v}: {e}");
     }
-    assert!(PipelineConfig::parse(
-        &common::TINY.replace("hfov_deg = 90.0", "hfov_deg = 179.0"),
-        "ok"
-    )
-    .is_ok());
+    assert!(PipelineConfig::parse(&common::TINY.replace("hfov_deg = 90.0", "hfov_deg = 179.0"), "ok").is_ok());
 }
 
 #[test]
 fn unknown_stage_is_refused() {
-    let e = err(&common::TINY.replace("\"project\"]", "\"projekt\"]"));
+    let e = err(&common::TINY.replace("\"project\"", "\"projekt\""));
     assert!(e.contains("projekt"), "{e}");
 }
 
 #[test]
 fn the_cli_exits_non_zero_and_writes_nothing() {
     let dir = tempfile::tempdir().unwrap();
-    let p = common::write_pipeline(
-        dir.path(),
-        "bad.toml",
-        &common::TINY.replace("hfov_deg = 90.0", "hfov_deg = 180.0"),
-    );
+    let p =
+        common::write_pipeline(dir.path(), "bad.toml", &common::TINY.replace("hfov_deg = 90.0", "hfov_deg = 180.0"));
     let out = dir.path().join("out");
     let o = common::unitedvln(&["run", p.to_str().unwrap(), "--out", out.to_str().unwrap()]);
     assert!(!o.status.success());
     let stderr = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        stderr.contains("camera.hfov_deg") && stderr.contains("bad.toml"),
-        "{stderr}"
-    );
+    assert!(stderr.contains("camera.hfov_deg") && stderr.contains("bad.toml"), "{stderr}");
     assert!(!out.exists(), "no output for a refused pipeline");
 }
 

@@ -18,11 +18,7 @@ fn random_pose(rng: &mut ChaCha8Rng) -> Pose {
         rng.random_range(-1.0..1.0),
     ));
     let rot = Rotation3::from_axis_angle(&axis, rng.random_range(-3.1..3.1));
-    let t = Vector3::new(
-        rng.random_range(-20.0..20.0),
-        rng.random_range(-3.0..3.0),
-        rng.random_range(-20.0..20.0),
-    );
+    let t = Vector3::new(rng.random_range(-20.0..20.0), rng.random_range(-3.0..3.0), rng.random_range(-20.0..20.0));
     // Store and read back as the trajectories dataset does (row-major f32).
     Pose::from_row_major(&Pose::new(rot, t).to_row_major())
 }
@@ -56,18 +52,9 @@ fn check_round_trip(intr: Intrinsics, seed: u64) {
                 let p = Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
                 let (u, w, d) = world_to_pixel(&intr, &v.pose, &p).expect("in front");
                 let d_true = v.depth[k] as f64;
-                assert!(
-                    (u - (j as f64 + 0.5)).abs() <= 1e-3,
-                    "u {u} for pixel column {j}"
-                );
-                assert!(
-                    (w - (i as f64 + 0.5)).abs() <= 1e-3,
-                    "v {w} for pixel row {i}"
-                );
-                assert!(
-                    ((d - d_true) / d_true).abs() <= 1e-4,
-                    "depth {d} vs {d_true}"
-                );
+                assert!((u - (j as f64 + 0.5)).abs() <= 1e-3, "u {u} for pixel column {j}");
+                assert!((w - (i as f64 + 0.5)).abs() <= 1e-3, "v {w} for pixel row {i}");
+                assert!(((d - d_true) / d_true).abs() <= 1e-4, "depth {d} vs {d_true}");
                 k += 1;
             }
         }
@@ -115,10 +102,7 @@ fn invalid_depth_is_skipped_and_counted() {
 
 fn one_box_scene(min: [f64; 3], max: [f64; 3]) -> Scene {
     Scene::new(
-        vec![Object {
-            shape: Shape::Box { min, max },
-            material: Material::flat([0.8, 0.6, 0.4]),
-        }],
+        vec![Object { shape: Shape::Box { min, max }, material: Material::flat([0.8, 0.6, 0.4]) }],
         [0.0, 0.0, 1.0],
         0.5,
     )
@@ -150,22 +134,14 @@ fn camera_facing_a_plane_gives_points_on_it() {
         let (points, invalid) = project_view(&row, 10.0);
         assert_eq!(invalid, 0);
         for p in &points.xyz {
-            assert!(
-                (p[2] as f64 + 3.0).abs() <= 1e-5,
-                "point {p:?} is off the plane z = -3"
-            );
+            assert!((p[2] as f64 + 3.0).abs() <= 1e-5, "point {p:?} is off the plane z = -3");
         }
     }
 }
 
 /// Nearest intersection of a ray with the six face rectangles of a box, written face by
 /// face (independent of the slab test the ray caster uses).
-fn analytic_box_depth(
-    o: Vector3<f64>,
-    d: Vector3<f64>,
-    min: [f64; 3],
-    max: [f64; 3],
-) -> Option<f64> {
+fn analytic_box_depth(o: Vector3<f64>, d: Vector3<f64>, min: [f64; 3], max: [f64; 3]) -> Option<f64> {
     let mut best: Option<f64> = None;
     for axis in 0..3 {
         for plane in [min[axis], max[axis]] {
@@ -177,9 +153,7 @@ fn analytic_box_depth(
                 continue;
             }
             let p = o + d * t;
-            let inside = (0..3)
-                .filter(|&a| a != axis)
-                .all(|a| p[a] >= min[a] - 1e-12 && p[a] <= max[a] + 1e-12);
+            let inside = (0..3).filter(|&a| a != axis).all(|a| p[a] >= min[a] - 1e-12 && p[a] <= max[a] + 1e-12);
             if inside && best.is_none_or(|b| t < b) {
                 best = Some(t);
             }
@@ -204,10 +178,7 @@ fn ray_cast_box_matches_analytic_intersection() {
             match analytic_box_depth(pose.translation, dir, min, max) {
                 // The direction has camera z = 1, so t is the planar depth.
                 Some(t) => {
-                    assert!(
-                        (d - t).abs() <= 1e-5 * t.max(1.0),
-                        "pixel ({j}, {i}): depth {d}, analytic {t}"
-                    );
+                    assert!((d - t).abs() <= 1e-5 * t.max(1.0), "pixel ({j}, {i}): depth {d}, analytic {t}");
                     hits += 1;
                 }
                 None => {
@@ -217,8 +188,5 @@ fn ray_cast_box_matches_analytic_intersection() {
             }
         }
     }
-    assert!(
-        hits > 300 && misses > 300,
-        "the box should fill part of the view ({hits} hits, {misses} misses)"
-    );
+    assert!(hits > 300 && misses > 300, "the box should fill part of the view ({hits} hits, {misses} misses)");
 }

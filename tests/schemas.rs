@@ -5,9 +5,7 @@ mod common;
 
 use std::sync::Arc;
 
-use arrow::array::{
-    ArrayRef, Float32Array, Float64Array, RecordBatch, StringArray, UInt32Array, UInt8Array,
-};
+use arrow::array::{ArrayRef, Float32Array, Float64Array, RecordBatch, StringArray, UInt32Array, UInt8Array};
 use arrow::datatypes::{DataType, Field, Schema};
 use parquet::arrow::ArrowWriter;
 
@@ -16,12 +14,7 @@ use unitedvln::dataset::{self, validate_part};
 fn run_tiny(dir: &std::path::Path) -> std::path::PathBuf {
     let p = common::write_pipeline(dir, "tiny.toml", common::TINY);
     let out = dir.join("out");
-    common::ok(&common::unitedvln(&[
-        "run",
-        p.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ]));
+    common::ok(&common::unitedvln(&["run", p.to_str().unwrap(), "--out", out.to_str().unwrap()]));
     out
 }
 
@@ -39,56 +32,25 @@ fn written_datasets_match_their_schema_files() {
             // with the JSON text of the schema file.
             let file = std::fs::File::open(&p).unwrap();
             let schema =
-                parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
-                    .unwrap()
-                    .schema()
-                    .clone();
+                parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).unwrap().schema().clone();
             let json: serde_json::Value = serde_json::from_str(
-                &std::fs::read_to_string(format!(
-                    "{}/schemas/{name}.json",
-                    env!("CARGO_MANIFEST_DIR")
-                ))
-                .unwrap(),
+                &std::fs::read_to_string(format!("{}/schemas/{name}.json", env!("CARGO_MANIFEST_DIR"))).unwrap(),
             )
             .unwrap();
             let cols = json["columns"].as_array().unwrap();
             assert_eq!(cols.len(), schema.fields().len(), "{name}: column count");
             for (c, f) in cols.iter().zip(schema.fields()) {
-                assert_eq!(
-                    c["name"].as_str().unwrap(),
-                    f.name(),
-                    "{name}: column order"
-                );
-                assert_eq!(
-                    c["nullable"].as_bool().unwrap(),
-                    f.is_nullable(),
-                    "{name}.{}",
-                    f.name()
-                );
+                assert_eq!(c["name"].as_str().unwrap(), f.name(), "{name}: column order");
+                assert_eq!(c["nullable"].as_bool().unwrap(), f.is_nullable(), "{name}.{}", f.name());
                 if let Some(t) = c["type"].as_str() {
-                    assert_eq!(
-                        t,
-                        unitedvln::dataset::schema::type_name(f.data_type()),
-                        "{name}.{}",
-                        f.name()
-                    );
+                    assert_eq!(t, unitedvln::dataset::schema::type_name(f.data_type()), "{name}.{}", f.name());
                 }
             }
-            assert_eq!(
-                schema
-                    .metadata()
-                    .get("unitedvln.dataset")
-                    .map(String::as_str),
-                Some(name)
-            );
+            assert_eq!(schema.metadata().get("unitedvln.dataset").map(String::as_str), Some(name));
         }
     }
     // The CLI agrees.
-    let o = common::unitedvln(&[
-        "schema",
-        "validate",
-        out.join("trajectories").to_str().unwrap(),
-    ]);
+    let o = common::unitedvln(&["schema", "validate", out.join("trajectories").to_str().unwrap()]);
     common::ok(&o);
 }
 
@@ -131,24 +93,12 @@ fn point_cloud_columns(x: ArrayRef, x_type: DataType) -> (Vec<Field>, Vec<ArrayR
 fn a_mistyped_column_is_rejected_naming_column_and_file() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("bad.parquet");
-    let (fields, cols) =
-        point_cloud_columns(Arc::new(Float64Array::from(vec![0.0])), DataType::Float64);
+    let (fields, cols) = point_cloud_columns(Arc::new(Float64Array::from(vec![0.0])), DataType::Float64);
     write_raw(&p, fields, cols);
-    let err = validate_part(&p, dataset::spec("point_cloud").unwrap())
-        .unwrap_err()
-        .to_string();
-    assert!(
-        err.contains("'x'") && err.contains("bad.parquet") && err.contains("float64"),
-        "{err}"
-    );
+    let err = validate_part(&p, dataset::spec("point_cloud").unwrap()).unwrap_err().to_string();
+    assert!(err.contains("'x'") && err.contains("bad.parquet") && err.contains("float64"), "{err}");
     // Through the CLI: non-zero exit and the same message.
-    let o = common::unitedvln(&[
-        "schema",
-        "validate",
-        "--dataset",
-        "point_cloud",
-        p.to_str().unwrap(),
-    ]);
+    let o = common::unitedvln(&["schema", "validate", "--dataset", "point_cloud", p.to_str().unwrap()]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("'x'"));
 }
@@ -157,42 +107,30 @@ fn a_mistyped_column_is_rejected_naming_column_and_file() {
 fn a_missing_column_is_rejected_naming_column_and_file() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("short.parquet");
-    let (mut fields, mut cols) =
-        point_cloud_columns(Arc::new(Float32Array::from(vec![0.0])), DataType::Float32);
+    let (mut fields, mut cols) = point_cloud_columns(Arc::new(Float32Array::from(vec![0.0])), DataType::Float32);
     fields.remove(5);
     cols.remove(5);
     write_raw(&p, fields, cols);
-    let err = validate_part(&p, dataset::spec("point_cloud").unwrap())
-        .unwrap_err()
-        .to_string();
-    assert!(
-        err.contains("missing column 'z'") && err.contains("short.parquet"),
-        "{err}"
-    );
+    let err = validate_part(&p, dataset::spec("point_cloud").unwrap()).unwrap_err().to_string();
+    assert!(err.contains("missing column 'z'") && err.contains("short.parquet"), "{err}");
 }
 
 #[test]
 fn nullability_and_extra_columns_are_checked() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("nullable.parquet");
-    let (mut fields, cols) =
-        point_cloud_columns(Arc::new(Float32Array::from(vec![0.0])), DataType::Float32);
+    let (mut fields, cols) = point_cloud_columns(Arc::new(Float32Array::from(vec![0.0])), DataType::Float32);
     fields[4] = Field::new("y", DataType::Float32, true);
     write_raw(&p, fields, cols);
-    let err = validate_part(&p, dataset::spec("point_cloud").unwrap())
-        .unwrap_err()
-        .to_string();
+    let err = validate_part(&p, dataset::spec("point_cloud").unwrap()).unwrap_err().to_string();
     assert!(err.contains("'y'") && err.contains("nullable"), "{err}");
 
     let p = dir.path().join("extra.parquet");
-    let (mut fields, mut cols) =
-        point_cloud_columns(Arc::new(Float32Array::from(vec![0.0])), DataType::Float32);
+    let (mut fields, mut cols) = point_cloud_columns(Arc::new(Float32Array::from(vec![0.0])), DataType::Float32);
     fields.push(Field::new("w", DataType::Float32, false));
     cols.push(Arc::new(Float32Array::from(vec![1.0])));
     write_raw(&p, fields, cols);
-    let err = validate_part(&p, dataset::spec("point_cloud").unwrap())
-        .unwrap_err()
-        .to_string();
+    let err = validate_part(&p, dataset::spec("point_cloud").unwrap()).unwrap_err().to_string();
     assert!(err.contains("unexpected column 'w'"), "{err}");
 }
 
@@ -202,11 +140,7 @@ fn schema_files_parse_and_list() {
         assert!(s.version >= 1);
         assert!(!s.sort_key.is_empty());
         for k in &s.sort_key {
-            assert!(
-                s.column(k).is_some(),
-                "{}: sort key {k} is a column",
-                s.dataset
-            );
+            assert!(s.column(k).is_some(), "{}: sort key {k} is a column", s.dataset);
         }
     }
     let o = common::unitedvln(&["schema", "show", "trajectories"]);

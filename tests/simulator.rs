@@ -13,26 +13,10 @@ fn same_seed_gives_byte_identical_parquet_whatever_the_thread_count() {
     let dir = tempfile::tempdir().unwrap();
     let p = common::write_pipeline(dir.path(), "tiny.toml", common::TINY);
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
-    common::ok(&common::unitedvln(&[
-        "run",
-        p.to_str().unwrap(),
-        "--out",
-        a.to_str().unwrap(),
-        "--threads",
-        "1",
-    ]));
-    common::ok(&common::unitedvln(&[
-        "run",
-        p.to_str().unwrap(),
-        "--out",
-        b.to_str().unwrap(),
-        "--threads",
-        "2",
-    ]));
+    common::ok(&common::unitedvln(&["run", p.to_str().unwrap(), "--out", a.to_str().unwrap(), "--threads", "1"]));
+    common::ok(&common::unitedvln(&["run", p.to_str().unwrap(), "--out", b.to_str().unwrap(), "--threads", "2"]));
     let (sa, sb) = (common::snapshot(&a), common::snapshot(&b));
-    let names = |s: &[(String, Vec<u8>, std::time::SystemTime)]| {
-        s.iter().map(|x| x.0.clone()).collect::<Vec<_>>()
-    };
+    let names = |s: &[(String, Vec<u8>, std::time::SystemTime)]| s.iter().map(|x| x.0.clone()).collect::<Vec<_>>();
     assert_eq!(names(&sa), names(&sb));
     assert!(sa.iter().filter(|x| x.0.ends_with(".parquet")).count() >= 3);
     for (x, y) in sa.iter().zip(&sb) {
@@ -49,11 +33,7 @@ fn different_seeds_give_different_houses() {
     let a = House::generate(sim::scene_seed(1, 0), &params);
     let b = House::generate(sim::scene_seed(2, 0), &params);
     let a2 = House::generate(sim::scene_seed(1, 0), &params);
-    assert_eq!(
-        format!("{:?}", a.rooms),
-        format!("{:?}", a2.rooms),
-        "generation is deterministic"
-    );
+    assert_eq!(format!("{:?}", a.rooms), format!("{:?}", a2.rooms), "generation is deterministic");
     assert_ne!(format!("{:?}", a.rooms), format!("{:?}", b.rooms));
     // And they look different from the same pose.
     let cfg = PipelineConfig::parse(common::TINY, "tiny").unwrap();
@@ -67,30 +47,18 @@ fn different_seeds_give_different_houses() {
 fn houses_have_rooms_doors_furniture_and_textures() {
     for seed in 0..6u64 {
         let h = House::generate(sim::scene_seed(seed, 0), &HouseParams::default());
-        assert!(
-            (3..=5).contains(&h.rooms.len()),
-            "seed {seed}: {} rooms",
-            h.rooms.len()
-        );
-        assert!(
-            h.doors.len() >= h.rooms.len() - 1,
-            "every room reachable through doorways"
-        );
+        assert!((3..=5).contains(&h.rooms.len()), "seed {seed}: {} rooms", h.rooms.len());
+        assert!(h.doors.len() >= h.rooms.len() - 1, "every room reachable through doorways");
         assert!(!h.furniture.is_empty());
         use unitedvln::sim::texture::Pattern;
         assert!(
-            h.rooms
-                .iter()
-                .all(|r| r.floor.pattern != Pattern::Flat && r.wall.pattern != Pattern::Flat),
+            h.rooms.iter().all(|r| r.floor.pattern != Pattern::Flat && r.wall.pattern != Pattern::Flat),
             "surfaces are textured"
         );
         // Every room has navigable floor.
         for r in 0..h.rooms.len() {
             assert!(
-                h.nav
-                    .navigable_cells()
-                    .iter()
-                    .any(|&(i, j)| h.nav.room(i, j) == Some(r)),
+                h.nav.navigable_cells().iter().any(|&(i, j)| h.nav.room(i, j) == Some(r)),
                 "seed {seed}: room {r} unreachable"
             );
         }
@@ -110,19 +78,12 @@ fn panorama_views_turn_clockwise_by_30_degrees() {
         let h = heading_of(axis.x, axis.z);
         let want = (heading - v as f64 * 30f64.to_radians()).rem_euclid(std::f64::consts::TAU);
         let diff = (h - want).rem_euclid(std::f64::consts::TAU);
-        assert!(
-            diff.min(std::f64::consts::TAU - diff) < 1e-9,
-            "view {v}: heading {h}, want {want}"
-        );
+        assert!(diff.min(std::f64::consts::TAU - diff) < 1e-9, "view {v}: heading {h}, want {want}");
         assert!((view_heading(heading, v, 12) - want).abs() < 1e-9);
         // Clockwise seen from above (+Y towards the viewer): the cross product of
         // successive axes points down.
         let next = rig.pose([1.0, 0.0, -2.0], heading, v + 1).rotation * Vector3::z();
-        assert!(
-            axis.cross(&next).y < 0.0,
-            "view {} is clockwise of view {v}",
-            v + 1
-        );
+        assert!(axis.cross(&next).y < 0.0, "view {} is clockwise of view {v}", v + 1);
         // Camera at the configured height.
         assert!((pose.translation.y - 1.25).abs() < 1e-12);
     }
@@ -144,14 +105,8 @@ fn neighbouring_views_overlap_consistently() {
     let intr = rig.intrinsics;
     let (mut checked, mut agree) = (0, 0);
     for v in 0..12u32 {
-        let (pa, pb) = (
-            rig.pose(pos, heading, v),
-            rig.pose(pos, heading, (v + 1) % 12),
-        );
-        let (da, db) = (
-            &views[v as usize].depth,
-            &views[((v + 1) % 12) as usize].depth,
-        );
+        let (pa, pb) = (rig.pose(pos, heading, v), rig.pose(pos, heading, (v + 1) % 12));
+        let (da, db) = (&views[v as usize].depth, &views[((v + 1) % 12) as usize].depth);
         // Pixels in the right-hand part of view i (more than 30° right of its axis).
         for i in (0..intr.height).step_by(3) {
             for j in 58..intr.width {
@@ -164,10 +119,7 @@ fn neighbouring_views_overlap_consistently() {
                 // Bearing relative to each view's axis differs by 30°.
                 let ba = ((j as f64 + 0.5 - intr.cx) / intr.fx).atan();
                 let bb = ((u - intr.cx) / intr.fx).atan();
-                assert!(
-                    (ba - bb - 30f64.to_radians()).abs() < 1e-6,
-                    "bearing shifts by 30°"
-                );
+                assert!((ba - bb - 30f64.to_radians()).abs() < 1e-6, "bearing shifts by 30°");
                 assert!(u < j as f64 + 0.5, "the point moves left in the next view");
                 assert!(u >= 0.0 && u < intr.width as f64 && w >= 0.0 && w < intr.height as f64);
                 let (ju, iw) = (u.floor() as u32, w.floor() as u32);
@@ -181,10 +133,7 @@ fn neighbouring_views_overlap_consistently() {
     }
     assert!(checked > 500);
     // Disagreement only where the nearest pixel straddles a depth edge.
-    assert!(
-        agree as f64 >= 0.9 * checked as f64,
-        "{agree}/{checked} reprojected depths agree"
-    );
+    assert!(agree as f64 >= 0.9 * checked as f64, "{agree}/{checked} reprojected depths agree");
 }
 
 #[test]
@@ -196,36 +145,19 @@ fn episodes_cross_rooms_with_valid_waypoints() {
         let house = scene_house(&cfg, k);
         for e in plan_scene(&cfg, k, &house).unwrap() {
             let ep = &e.episode;
-            assert!(
-                ep.rooms.len() >= 2,
-                "{}: passes {} rooms",
-                e.episode_id,
-                ep.rooms.len()
-            );
+            assert!(ep.rooms.len() >= 2, "{}: passes {} rooms", e.episode_id, ep.rooms.len());
             assert!(ep.waypoints.len() >= 2 && ep.waypoints.len() <= 10);
             for w in ep.waypoints.windows(2) {
                 let d = ((w[1][0] - w[0][0]).powi(2) + (w[1][2] - w[0][2]).powi(2)).sqrt();
+                assert!((0.25 - 1e-9..=3.0 + 1e-9).contains(&d), "{}: spacing {d}", e.episode_id);
                 assert!(
-                    (0.25 - 1e-9..=3.0 + 1e-9).contains(&d),
-                    "{}: spacing {d}",
-                    e.episode_id
-                );
-                assert!(
-                    house
-                        .nav
-                        .line_of_sight((w[0][0], w[0][2]), (w[1][0], w[1][2])),
+                    house.nav.line_of_sight((w[0][0], w[0][2]), (w[1][0], w[1][2])),
                     "straight moves stay navigable"
                 );
             }
-            assert!(
-                ep.instruction.starts_with(char::is_uppercase) && ep.instruction.ends_with('.')
-            );
+            assert!(ep.instruction.starts_with(char::is_uppercase) && ep.instruction.ends_with('.'));
             assert!(ep.instruction.contains("stop"), "{}", ep.instruction);
-            assert!(
-                ep.instruction.contains("doorway"),
-                "crossing rooms means a doorway: {}",
-                ep.instruction
-            );
+            assert!(ep.instruction.contains("doorway"), "crossing rooms means a doorway: {}", ep.instruction);
         }
     }
 }

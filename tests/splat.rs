@@ -11,17 +11,14 @@ struct Case {
 fn load(name: &str) -> Case {
     let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/gsplat");
     let meta: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(format!("{dir}/{name}.json")).unwrap())
-            .unwrap();
+        serde_json::from_str(&std::fs::read_to_string(format!("{dir}/{name}.json")).unwrap()).unwrap();
     let bytes = std::fs::read(format!("{dir}/{name}.bin")).unwrap();
     let mut arrays = std::collections::BTreeMap::new();
     let mut off = 0;
     for a in meta["arrays"].as_array().unwrap() {
         let n = a["count"].as_u64().unwrap() as usize;
-        let v: Vec<f32> = bytes[off..off + 4 * n]
-            .chunks(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect();
+        let v: Vec<f32> =
+            bytes[off..off + 4 * n].chunks(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
         off += 4 * n;
         arrays.insert(a["name"].as_str().unwrap().to_string(), v);
     }
@@ -46,15 +43,9 @@ impl Case {
         let q = self.a("quats");
         let s = self.a("scales");
         Gaussians {
-            means: (0..n)
-                .map(|i| [m[3 * i], m[3 * i + 1], m[3 * i + 2]])
-                .collect(),
-            quats: (0..n)
-                .map(|i| [q[4 * i], q[4 * i + 1], q[4 * i + 2], q[4 * i + 3]])
-                .collect(),
-            scales: (0..n)
-                .map(|i| [s[3 * i], s[3 * i + 1], s[3 * i + 2]])
-                .collect(),
+            means: (0..n).map(|i| [m[3 * i], m[3 * i + 1], m[3 * i + 2]]).collect(),
+            quats: (0..n).map(|i| [q[4 * i], q[4 * i + 1], q[4 * i + 2], q[4 * i + 3]]).collect(),
+            scales: (0..n).map(|i| [s[3 * i], s[3 * i + 1], s[3 * i + 2]]).collect(),
             opacities: self.a("opacities").to_vec(),
             features: self.a("colors").to_vec(),
             channels: ch,
@@ -95,17 +86,9 @@ fn check(name: &str, max_flip_fraction: f64) {
     let g = case.gaussians();
     let cams = case.cameras();
     let settings = case.settings();
-    let (w, h, ch) = (
-        case.u("width") as usize,
-        case.u("height") as usize,
-        case.u("channels") as usize,
-    );
+    let (w, h, ch) = (case.u("width") as usize, case.u("height") as usize, case.u("channels") as usize);
     let (radii, means2d) = (case.a("radii"), case.a("means2d"));
-    let (gold_c, gold_a, gold_d) = (
-        case.a("render_colors"),
-        case.a("render_alphas"),
-        case.a("render_depths"),
-    );
+    let (gold_c, gold_a, gold_d) = (case.a("render_colors"), case.a("render_alphas"), case.a("render_depths"));
     let mut flips = 0usize;
     let mut worst: f32 = 0.0;
     for (c, cam) in cams.iter().enumerate() {
@@ -120,10 +103,7 @@ fn check(name: &str, max_flip_fraction: f64) {
                 p.radius
             );
             if rx > 0 {
-                assert!(
-                    (p.mean2d[0] - means2d[2 * k]).abs() < 1e-3
-                        && (p.mean2d[1] - means2d[2 * k + 1]).abs() < 1e-3
-                );
+                assert!((p.mean2d[0] - means2d[2 * k]).abs() < 1e-3 && (p.mean2d[1] - means2d[2 * k + 1]).abs() < 1e-3);
             }
         }
         let img = splat::render_view(&g, cam, &settings);
@@ -147,10 +127,7 @@ fn check(name: &str, max_flip_fraction: f64) {
         }
     }
     let total = cams.len() * w * h;
-    eprintln!(
-        "{name}: max abs error {worst:e} on {} pixels, {flips} threshold flips",
-        total - flips
-    );
+    eprintln!("{name}: max abs error {worst:e} on {} pixels, {flips} threshold flips", total - flips);
     assert!(
         (flips as f64) <= max_flip_fraction * total as f64,
         "{name}: {flips} of {total} pixels differ by more than 1e-5"
@@ -219,17 +196,11 @@ fn single_isotropic_gaussian_has_the_analytic_profile() {
             }
             let got = img.alpha[i * 48 + j];
             if dx.abs() <= radius && dy.abs() <= radius || alpha == 0.0 {
-                assert!(
-                    (got - alpha).abs() < 1e-6,
-                    "pixel ({j}, {i}): {got} vs {alpha}"
-                );
+                assert!((got - alpha).abs() < 1e-6, "pixel ({j}, {i}): {got} vs {alpha}");
             }
             assert!((img.colour[(i * 48 + j) * 3 + 1] - 0.5 * got).abs() < 1e-6);
             if got > 0.0 {
-                assert!(
-                    (img.depth[i * 48 + j] - z).abs() < 1e-5 * z,
-                    "expected depth of one Gaussian is its depth"
-                );
+                assert!((img.depth[i * 48 + j] - z).abs() < 1e-5 * z, "expected depth of one Gaussian is its depth");
             }
         }
     }

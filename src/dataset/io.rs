@@ -30,12 +30,10 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = tmp_path(path);
     {
         let mut f = File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-        f.write_all(bytes)
-            .with_context(|| format!("writing {}", tmp.display()))?;
+        f.write_all(bytes).with_context(|| format!("writing {}", tmp.display()))?;
         f.sync_all()?;
     }
-    std::fs::rename(&tmp, path)
-        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
     Ok(())
 }
 
@@ -85,13 +83,7 @@ impl PartWriter {
             .set_max_row_group_row_count(Some(row_group_rows.max(1)))
             .build();
         let writer = ArrowWriter::try_new(BufWriter::new(file), schema.clone(), Some(props))?;
-        Ok(PartWriter {
-            path: path.to_path_buf(),
-            tmp,
-            writer: Some(writer),
-            schema,
-            rows: 0,
-        })
+        Ok(PartWriter { path: path.to_path_buf(), tmp, writer: Some(writer), schema, rows: 0 })
     }
 
     pub fn schema(&self) -> Arc<Schema> {
@@ -100,10 +92,7 @@ impl PartWriter {
 
     pub fn write(&mut self, batch: &RecordBatch) -> Result<()> {
         if batch.schema().fields() != self.schema.fields() {
-            bail!(
-                "internal: batch for {} does not have the dataset's schema",
-                self.path.display()
-            );
+            bail!("internal: batch for {} does not have the dataset's schema", self.path.display());
         }
         self.rows += batch.num_rows() as u64;
         self.writer
@@ -122,25 +111,16 @@ impl PartWriter {
     /// Closes, syncs and renames into place.
     pub fn finish(mut self) -> Result<PartInfo> {
         let writer = self.writer.take().expect("writer open");
-        let mut inner = writer
-            .into_inner()
-            .with_context(|| format!("closing {}", self.tmp.display()))?;
+        let mut inner = writer.into_inner().with_context(|| format!("closing {}", self.tmp.display()))?;
         inner.flush()?;
-        let file = inner
-            .into_inner()
-            .map_err(|e| anyhow!("flushing {}: {}", self.tmp.display(), e.error()))?;
+        let file = inner.into_inner().map_err(|e| anyhow!("flushing {}: {}", self.tmp.display(), e.error()))?;
         file.sync_all()?;
         drop(file);
         let sha256 = sha256_file(&self.tmp)?;
         let bytes = std::fs::metadata(&self.tmp)?.len();
-        std::fs::rename(&self.tmp, &self.path).with_context(|| {
-            format!("renaming {} to {}", self.tmp.display(), self.path.display())
-        })?;
-        Ok(PartInfo {
-            rows: self.rows,
-            bytes,
-            sha256,
-        })
+        std::fs::rename(&self.tmp, &self.path)
+            .with_context(|| format!("renaming {} to {}", self.tmp.display(), self.path.display()))?;
+        Ok(PartInfo { rows: self.rows, bytes, sha256 })
     }
 }
 
@@ -155,11 +135,7 @@ impl Drop for PartWriter {
 }
 
 /// Opens a part after checking its schema against the spec; errors name the file.
-pub fn open_part(
-    path: &Path,
-    spec: &DatasetSpec,
-    batch_rows: usize,
-) -> Result<ParquetRecordBatchReader> {
+pub fn open_part(path: &Path, spec: &DatasetSpec, batch_rows: usize) -> Result<ParquetRecordBatchReader> {
     let file = File::open(path).with_context(|| format!("opening {}", path.display()))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file)
         .with_context(|| format!("{}: not a readable Parquet file", path.display()))?;
@@ -175,9 +151,7 @@ pub fn validate_part(path: &Path, spec: &DatasetSpec) -> Result<()> {
 /// Reads a whole part (small datasets only: episodes, manifests of tests).
 pub fn read_part(path: &Path, spec: &DatasetSpec) -> Result<Vec<RecordBatch>> {
     let reader = open_part(path, spec, 8192)?;
-    reader
-        .map(|b| b.with_context(|| format!("reading {}", path.display())))
-        .collect()
+    reader.map(|b| b.with_context(|| format!("reading {}", path.display()))).collect()
 }
 
 /// A typed column of a batch; errors name the column and the file.

@@ -11,14 +11,13 @@ use serde_json::Value;
 /// The embedded schema files, by dataset name.
 const SCHEMA_FILES: &[(&str, &str)] = &[
     ("episodes", include_str!("../../schemas/episodes.json")),
-    (
-        "trajectories",
-        include_str!("../../schemas/trajectories.json"),
-    ),
-    (
-        "point_cloud",
-        include_str!("../../schemas/point_cloud.json"),
-    ),
+    ("trajectories", include_str!("../../schemas/trajectories.json")),
+    ("point_cloud", include_str!("../../schemas/point_cloud.json")),
+    ("primitives", include_str!("../../schemas/primitives.json")),
+    ("gaussians", include_str!("../../schemas/gaussians.json")),
+    ("renders", include_str!("../../schemas/renders.json")),
+    ("quality", include_str!("../../schemas/quality.json")),
+    ("splat_views", include_str!("../../schemas/splat_views.json")),
 ];
 
 #[derive(Debug, Clone)]
@@ -43,11 +42,8 @@ pub struct DatasetSpec {
 impl DatasetSpec {
     /// The Arrow schema, with the dataset name and schema version in its metadata.
     pub fn arrow_schema(&self) -> Arc<Schema> {
-        let fields: Vec<Field> = self
-            .columns
-            .iter()
-            .map(|c| Field::new(&c.name, c.data_type.clone(), c.nullable))
-            .collect();
+        let fields: Vec<Field> =
+            self.columns.iter().map(|c| Field::new(&c.name, c.data_type.clone(), c.nullable)).collect();
         let mut meta = std::collections::HashMap::new();
         meta.insert(META_DATASET.to_string(), self.dataset.clone());
         meta.insert(META_VERSION.to_string(), self.version.to_string());
@@ -62,12 +58,7 @@ impl DatasetSpec {
     pub fn check(&self, schema: &Schema, file: &str) -> Result<()> {
         for col in &self.columns {
             let Ok(field) = schema.field_with_name(&col.name) else {
-                bail!(
-                    "{file}: missing column '{}' (dataset {} schema v{})",
-                    col.name,
-                    self.dataset,
-                    self.version
-                );
+                bail!("{file}: missing column '{}' (dataset {} schema v{})", col.name, self.dataset, self.version);
             };
             if !same_type(field.data_type(), &col.data_type) {
                 bail!(
@@ -102,11 +93,7 @@ impl DatasetSpec {
         }
         if let Some(v) = schema.metadata().get(META_VERSION) {
             if v != &self.version.to_string() {
-                bail!(
-                    "{file}: written with {} schema v{v}, this build reads v{}",
-                    self.dataset,
-                    self.version
-                );
+                bail!("{file}: written with {} schema v{v}, this build reads v{}", self.dataset, self.version);
             }
         }
         Ok(())
@@ -120,8 +107,7 @@ pub const META_VERSION: &str = "unitedvln.schema_version";
 /// compared for lists ("item" vs "element" depends on the writer).
 fn same_type(a: &DataType, b: &DataType) -> bool {
     match (a, b) {
-        (DataType::List(x), DataType::List(y))
-        | (DataType::LargeList(x), DataType::LargeList(y)) => {
+        (DataType::List(x), DataType::List(y)) | (DataType::LargeList(x), DataType::LargeList(y)) => {
             x.is_nullable() == y.is_nullable() && same_type(x.data_type(), y.data_type())
         }
         (DataType::FixedSizeList(x, n), DataType::FixedSizeList(y, m)) => {
@@ -158,10 +144,7 @@ pub fn type_name(t: &DataType) -> String {
         }
         DataType::Struct(fs) => format!(
             "struct<{}>",
-            fs.iter()
-                .map(|f| format!("{}: {}", f.name(), type_name(f.data_type())))
-                .collect::<Vec<_>>()
-                .join(", ")
+            fs.iter().map(|f| format!("{}: {}", f.name(), type_name(f.data_type()))).collect::<Vec<_>>().join(", ")
         ),
         other => format!("{other:?}"),
     }
@@ -184,26 +167,17 @@ fn parse_type(v: &Value, at: &str) -> Result<DataType> {
         }),
         Value::Object(o) => {
             if let Some(item) = o.get("list") {
-                Ok(DataType::List(Arc::new(Field::new(
-                    "item",
-                    parse_type(item, at)?,
-                    false,
-                ))))
+                Ok(DataType::List(Arc::new(Field::new("item", parse_type(item, at)?, false))))
             } else if let Some(item) = o.get("fixed_size_list") {
                 let n = o
                     .get("size")
                     .and_then(Value::as_i64)
                     .ok_or_else(|| anyhow!("{at}: fixed_size_list needs 'size'"))?;
-                Ok(DataType::FixedSizeList(
-                    Arc::new(Field::new("item", parse_type(item, at)?, false)),
-                    n as i32,
-                ))
+                Ok(DataType::FixedSizeList(Arc::new(Field::new("item", parse_type(item, at)?, false)), n as i32))
             } else if let Some(Value::Array(fields)) = o.get("struct") {
                 let fs: Result<Vec<Field>> = fields
                     .iter()
-                    .map(|f| {
-                        parse_column(f, at).map(|c| Field::new(c.name, c.data_type, c.nullable))
-                    })
+                    .map(|f| parse_column(f, at).map(|c| Field::new(c.name, c.data_type, c.nullable)))
                     .collect();
                 Ok(DataType::Struct(Fields::from(fs?)))
             } else {
@@ -215,64 +189,33 @@ fn parse_type(v: &Value, at: &str) -> Result<DataType> {
 }
 
 fn parse_column(v: &Value, at: &str) -> Result<ColumnSpec> {
-    let name = v
-        .get("name")
-        .and_then(Value::as_str)
-        .ok_or_else(|| anyhow!("{at}: a column needs 'name'"))?;
+    let name = v.get("name").and_then(Value::as_str).ok_or_else(|| anyhow!("{at}: a column needs 'name'"))?;
     let at = format!("{at}: column '{name}'");
     let t = v.get("type").ok_or_else(|| anyhow!("{at}: needs 'type'"))?;
     Ok(ColumnSpec {
         name: name.to_string(),
         data_type: parse_type(t, &at)?,
-        nullable: v
-            .get("nullable")
-            .and_then(Value::as_bool)
-            .ok_or_else(|| anyhow!("{at}: needs 'nullable'"))?,
-        description: v
-            .get("description")
-            .and_then(Value::as_str)
-            .unwrap_or_default()
-            .to_string(),
+        nullable: v.get("nullable").and_then(Value::as_bool).ok_or_else(|| anyhow!("{at}: needs 'nullable'"))?,
+        description: v.get("description").and_then(Value::as_str).unwrap_or_default().to_string(),
     })
 }
 
 /// Parses a schema file's text; `origin` names it in errors.
 pub fn parse_spec(text: &'static str, origin: &str) -> Result<DatasetSpec> {
-    let v: Value =
-        serde_json::from_str(text).with_context(|| format!("{origin}: not valid JSON"))?;
-    let dataset = v
-        .get("dataset")
-        .and_then(Value::as_str)
-        .ok_or_else(|| anyhow!("{origin}: needs 'dataset'"))?;
-    let version = v
-        .get("version")
-        .and_then(Value::as_u64)
-        .ok_or_else(|| anyhow!("{origin}: needs 'version'"))?;
-    let cols = v
-        .get("columns")
-        .and_then(Value::as_array)
-        .ok_or_else(|| anyhow!("{origin}: needs 'columns'"))?;
+    let v: Value = serde_json::from_str(text).with_context(|| format!("{origin}: not valid JSON"))?;
+    let dataset = v.get("dataset").and_then(Value::as_str).ok_or_else(|| anyhow!("{origin}: needs 'dataset'"))?;
+    let version = v.get("version").and_then(Value::as_u64).ok_or_else(|| anyhow!("{origin}: needs 'version'"))?;
+    let cols = v.get("columns").and_then(Value::as_array).ok_or_else(|| anyhow!("{origin}: needs 'columns'"))?;
     Ok(DatasetSpec {
         dataset: dataset.to_string(),
         version: version as u32,
-        description: v
-            .get("description")
-            .and_then(Value::as_str)
-            .unwrap_or_default()
-            .to_string(),
+        description: v.get("description").and_then(Value::as_str).unwrap_or_default().to_string(),
         sort_key: v
             .get("sort_key")
             .and_then(Value::as_array)
-            .map(|a| {
-                a.iter()
-                    .filter_map(|s| s.as_str().map(String::from))
-                    .collect()
-            })
+            .map(|a| a.iter().filter_map(|s| s.as_str().map(String::from)).collect())
             .unwrap_or_default(),
-        columns: cols
-            .iter()
-            .map(|c| parse_column(c, origin))
-            .collect::<Result<_>>()?,
+        columns: cols.iter().map(|c| parse_column(c, origin)).collect::<Result<_>>()?,
         source: text,
     })
 }
@@ -283,13 +226,8 @@ fn registry() -> &'static Vec<DatasetSpec> {
         SCHEMA_FILES
             .iter()
             .map(|(name, text)| {
-                let spec = parse_spec(text, &format!("schemas/{name}.json"))
-                    .expect("embedded schemas are valid");
-                assert_eq!(
-                    spec.dataset, *name,
-                    "schemas/{name}.json names dataset {}",
-                    spec.dataset
-                );
+                let spec = parse_spec(text, &format!("schemas/{name}.json")).expect("embedded schemas are valid");
+                assert_eq!(spec.dataset, *name, "schemas/{name}.json names dataset {}", spec.dataset);
                 spec
             })
             .collect()
@@ -298,19 +236,12 @@ fn registry() -> &'static Vec<DatasetSpec> {
 
 /// The spec of a dataset by name.
 pub fn spec(name: &str) -> Result<&'static DatasetSpec> {
-    registry()
-        .iter()
-        .find(|s| s.dataset == name)
-        .ok_or_else(|| {
-            anyhow!(
-                "no dataset named '{name}' (known: {})",
-                registry()
-                    .iter()
-                    .map(|s| s.dataset.as_str())
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            )
-        })
+    registry().iter().find(|s| s.dataset == name).ok_or_else(|| {
+        anyhow!(
+            "no dataset named '{name}' (known: {})",
+            registry().iter().map(|s| s.dataset.as_str()).collect::<Vec<_>>().join(", ")
+        )
+    })
 }
 
 /// All known dataset specs.

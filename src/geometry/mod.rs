@@ -30,14 +30,7 @@ impl Intrinsics {
     /// Square pixels, principal point at the image centre, horizontal field of view in degrees.
     pub fn from_hfov(width: u32, height: u32, hfov_deg: f64) -> Self {
         let fx = (width as f64 / 2.0) / (hfov_deg.to_radians() / 2.0).tan();
-        Intrinsics {
-            fx,
-            fy: fx,
-            cx: width as f64 / 2.0,
-            cy: height as f64 / 2.0,
-            width,
-            height,
-        }
+        Intrinsics { fx, fy: fx, cx: width as f64 / 2.0, cy: height as f64 / 2.0, width, height }
     }
 
     pub fn hfov_deg(&self) -> f64 {
@@ -63,11 +56,7 @@ impl Intrinsics {
         if p.z <= 0.0 {
             return None;
         }
-        Some((
-            self.fx * p.x / p.z + self.cx,
-            self.fy * p.y / p.z + self.cy,
-            p.z,
-        ))
+        Some((self.fx * p.x / p.z + self.cx, self.fy * p.y / p.z + self.cy, p.z))
     }
 
     pub fn matrix(&self) -> Matrix3<f64> {
@@ -84,10 +73,7 @@ pub struct Pose {
 
 impl Pose {
     pub fn new(rotation: Rotation3<f64>, translation: Vector3<f64>) -> Self {
-        Pose {
-            rotation,
-            translation,
-        }
+        Pose { rotation, translation }
     }
 
     /// The camera of a Habitat agent: at `position` (world), looking horizontally at
@@ -96,10 +82,7 @@ impl Pose {
         let habitat_cam_to_world = Rotation3::from_axis_angle(&Vector3::y_axis(), heading);
         let [a, b, c] = HABITAT_CAMERA_TO_OPENCV;
         let flip = Rotation3::from_matrix_unchecked(Matrix3::from_diagonal(&Vector3::new(a, b, c)));
-        Pose {
-            rotation: habitat_cam_to_world * flip,
-            translation: position,
-        }
+        Pose { rotation: habitat_cam_to_world * flip, translation: position }
     }
 
     pub fn camera_to_world(&self, p: &Point3<f64>) -> Point3<f64> {
@@ -150,8 +133,7 @@ impl Pose {
 
     pub fn matrix(&self) -> Matrix4<f64> {
         let mut m = Matrix4::identity();
-        m.fixed_view_mut::<3, 3>(0, 0)
-            .copy_from(self.rotation.matrix());
+        m.fixed_view_mut::<3, 3>(0, 0).copy_from(self.rotation.matrix());
         m.fixed_view_mut::<3, 1>(0, 3).copy_from(&self.translation);
         m
     }

@@ -15,6 +15,10 @@ pub enum StageName {
     Episodes,
     Simulate,
     Project,
+    Stq,
+    Gaussians,
+    Render,
+    Quality,
 }
 
 impl StageName {
@@ -23,6 +27,10 @@ impl StageName {
             StageName::Episodes => "episodes",
             StageName::Simulate => "simulate",
             StageName::Project => "project",
+            StageName::Stq => "stq",
+            StageName::Gaussians => "gaussians",
+            StageName::Render => "render",
+            StageName::Quality => "quality",
         }
     }
 }
@@ -37,6 +45,12 @@ pub struct PipelineConfig {
     pub simulator: SimulatorConfig,
     #[serde(default)]
     pub project: ProjectConfig,
+    #[serde(default)]
+    pub stq: crate::stq::StqParams,
+    #[serde(default)]
+    pub gaussians: crate::gaussians::AnalyticInitialiser,
+    #[serde(default)]
+    pub render: crate::stages::render::RenderConfig,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -69,14 +83,7 @@ pub struct CameraConfig {
 
 impl Default for CameraConfig {
     fn default() -> Self {
-        CameraConfig {
-            width: 224,
-            height: 224,
-            hfov_deg: 90.0,
-            views: 12,
-            camera_height: 1.25,
-            max_depth: 10.0,
-        }
+        CameraConfig { width: 224, height: 224, hfov_deg: 90.0, views: 12, camera_height: 1.25, max_depth: 10.0 }
     }
 }
 
@@ -140,16 +147,13 @@ fn one() -> i64 {
 impl PipelineConfig {
     /// Reads and checks a pipeline file; errors name the file and the key.
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("reading pipeline {}", path.display()))?;
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading pipeline {}", path.display()))?;
         Self::parse(&text, &path.display().to_string())
     }
 
     pub fn parse(text: &str, origin: &str) -> Result<Self> {
-        let cfg: PipelineConfig =
-            toml::from_str(text).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
-        cfg.validate()
-            .map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
+        let cfg: PipelineConfig = toml::from_str(text).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
+        cfg.validate().map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
         Ok(cfg)
     }
 
@@ -174,26 +178,16 @@ impl PipelineConfig {
         }
         positive("pipeline.shards", self.pipeline.shards)?;
         if self.pipeline.threads < 0 {
-            bail!(
-                "pipeline.threads must be 0 (all cores) or positive (got {})",
-                self.pipeline.threads
-            );
+            bail!("pipeline.threads must be 0 (all cores) or positive (got {})", self.pipeline.threads);
         }
         let c = &self.camera;
         positive("camera.width", c.width)?;
         positive("camera.height", c.height)?;
         if c.width > 8192 || c.height > 8192 {
-            bail!(
-                "camera.width and camera.height must be at most 8192 (got {}x{})",
-                c.width,
-                c.height
-            );
+            bail!("camera.width and camera.height must be at most 8192 (got {}x{})", c.width, c.height);
         }
         if !(c.hfov_deg.is_finite() && c.hfov_deg > 0.0 && c.hfov_deg < 180.0) {
-            bail!(
-                "camera.hfov_deg must be in (0, 180) degrees (got {})",
-                c.hfov_deg
-            );
+            bail!("camera.hfov_deg must be in (0, 180) degrees (got {})", c.hfov_deg);
         }
         positive("camera.views", c.views)?;
         positive_f("camera.camera_height", c.camera_height)?;
@@ -202,36 +196,28 @@ impl PipelineConfig {
         positive("simulator.scenes", s.scenes)?;
         positive("simulator.episodes_per_scene", s.episodes_per_scene)?;
         if s.max_steps < 2 {
-            bail!(
-                "simulator.max_steps must be at least 2 (got {})",
-                s.max_steps
-            );
+            bail!("simulator.max_steps must be at least 2 (got {})", s.max_steps);
         }
         positive("simulator.rooms_min", s.rooms_min)?;
         if s.rooms_min < 2 {
-            bail!(
-                "simulator.rooms_min must be at least 2: episodes cross rooms (got {})",
-                s.rooms_min
-            );
+            bail!("simulator.rooms_min must be at least 2: episodes cross rooms (got {})", s.rooms_min);
         }
         if s.rooms_max < s.rooms_min || s.rooms_max > 8 {
-            bail!(
-                "simulator.rooms_max must be in [rooms_min, 8] (got {})",
-                s.rooms_max
-            );
+            bail!("simulator.rooms_max must be in [rooms_min, 8] (got {})", s.rooms_max);
         }
         if s.furniture_min < 0 || s.furniture_max < s.furniture_min || s.furniture_max > 8 {
-            bail!("simulator.furniture_min/furniture_max must satisfy 0 <= min <= max <= 8 (got {}, {})", s.furniture_min, s.furniture_max);
+            bail!(
+                "simulator.furniture_min/furniture_max must satisfy 0 <= min <= max <= 8 (got {}, {})",
+                s.furniture_min,
+                s.furniture_max
+            );
         }
         positive_f("simulator.agent_radius", s.agent_radius)?;
         positive_f("simulator.nav_cell", s.nav_cell)?;
         positive_f("simulator.goal_radius", s.goal_radius)?;
         positive_f("simulator.candidate_min", s.candidate_min)?;
         if !(s.candidate_max.is_finite() && s.candidate_max > s.candidate_min) {
-            bail!(
-                "simulator.candidate_max must exceed simulator.candidate_min (got {})",
-                s.candidate_max
-            );
+            bail!("simulator.candidate_max must exceed simulator.candidate_min (got {})", s.candidate_max);
         }
         if s.split.is_empty() {
             bail!("simulator.split must not be empty");
@@ -242,6 +228,33 @@ impl PipelineConfig {
                 self.project.voxel_size
             );
         }
+        let q = &self.stq;
+        positive_f("stq.radius", q.radius)?;
+        positive_f("stq.voxel", q.voxel)?;
+        positive_f("stq.epsilon", q.epsilon)?;
+        if q.k == 0 || q.k > 256 {
+            bail!("stq.k must be in 1..=256 (got {})", q.k);
+        }
+        if !(0.0..=1.0).contains(&q.density_quantile) {
+            bail!("stq.density_quantile must be in [0, 1] (got {})", q.density_quantile);
+        }
+        let g = &self.gaussians;
+        if g.neighbours == 0 {
+            bail!("gaussians.neighbours must be at least 1");
+        }
+        if !(g.scale_min > 0.0 && g.scale_max >= g.scale_min && g.scale_max.is_finite()) {
+            bail!("gaussians.scale_min/scale_max must satisfy 0 < min <= max (got {}, {})", g.scale_min, g.scale_max);
+        }
+        if !(g.opacity > 0.0 && g.opacity <= 1.0) {
+            bail!("gaussians.opacity must be in (0, 1] (got {})", g.opacity);
+        }
+        let r = &self.render;
+        if r.random_targets > 3 {
+            bail!("render.random_targets must be at most 3 (got {})", r.random_targets);
+        }
+        if !(r.alpha_max > 0.0 && r.alpha_max < 1.0) {
+            bail!("render.alpha_max must be in (0, 1) (got {})", r.alpha_max);
+        }
         Ok(())
     }
 
@@ -250,11 +263,7 @@ impl PipelineConfig {
     }
 
     pub fn intrinsics(&self) -> Intrinsics {
-        Intrinsics::from_hfov(
-            self.camera.width as u32,
-            self.camera.height as u32,
-            self.camera.hfov_deg,
-        )
+        Intrinsics::from_hfov(self.camera.width as u32, self.camera.height as u32, self.camera.hfov_deg)
     }
 
     pub fn rig(&self) -> Rig {
@@ -279,9 +288,6 @@ impl PipelineConfig {
     }
 
     pub fn episode_params(&self) -> EpisodeParams {
-        EpisodeParams {
-            max_steps: self.simulator.max_steps as u32,
-            ..EpisodeParams::default()
-        }
+        EpisodeParams { max_steps: self.simulator.max_steps as u32, ..EpisodeParams::default() }
     }
 }

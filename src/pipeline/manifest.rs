@@ -35,8 +35,8 @@ pub struct Manifest {
     pub shards: u32,
     /// The stage's configuration as hashed (for people reading the manifest).
     pub config: serde_json::Value,
-    /// Input dataset name, if the stage reads one.
-    pub input: Option<String>,
+    /// Input datasets (main first).
+    pub inputs: Vec<String>,
     pub parts: BTreeMap<String, PartEntry>,
 }
 
@@ -51,17 +51,25 @@ impl Manifest {
         if !p.exists() {
             return Ok(None);
         }
-        let text =
-            std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
-        let m = serde_json::from_str(&text)
-            .with_context(|| format!("{}: not a valid manifest", p.display()))?;
+        let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
+        let m = serde_json::from_str(&text).with_context(|| format!("{}: not a valid manifest", p.display()))?;
         Ok(Some(m))
     }
 
+    /// The manifest of an output dataset, or None (with a warning) when it cannot be read,
+    /// e.g. one written by another version: its parts are then redone.
+    pub fn read_or_warn(dataset_dir: &Path) -> Option<Manifest> {
+        match Self::read(dataset_dir) {
+            Ok(m) => m,
+            Err(e) => {
+                tracing::warn!("{e:#}; its parts will be redone");
+                None
+            }
+        }
+    }
+
     pub fn part(&self, shard: u32, shards: u32) -> Option<&PartEntry> {
-        self.parts
-            .get(&part_name(shard, shards))
-            .filter(|e| e.shards == shards)
+        self.parts.get(&part_name(shard, shards)).filter(|e| e.shards == shards)
     }
 }
 
@@ -78,8 +86,7 @@ impl Lock {
             .write(true)
             .open(&p)
             .with_context(|| format!("opening {}", p.display()))?;
-        f.lock()
-            .with_context(|| format!("locking {}", p.display()))?;
+        f.lock().with_context(|| format!("locking {}", p.display()))?;
         Ok(Lock(f))
     }
 }
@@ -92,32 +99,19 @@ impl Drop for Lock {
 
 /// Records a finished part. Parts written for another shard count are dropped from the
 /// manifest and deleted, so a dataset never mixes two partitionings.
-pub fn record_part(
-    dataset_dir: &Path,
-    template: &Manifest,
-    name: String,
-    entry: PartEntry,
-) -> Result<Manifest> {
+pub fn record_part(dataset_dir: &Path, template: &Manifest, name: String, entry: PartEntry) -> Result<Manifest> {
     let _lock = Lock::take(dataset_dir)?;
-    let mut m = match Manifest::read(dataset_dir)? {
+    let mut m = match Manifest::read_or_warn(dataset_dir) {
         Some(m) => m,
-        None => Manifest {
-            parts: BTreeMap::new(),
-            ..template.clone()
-        },
+        None => Manifest { parts: BTreeMap::new(), ..template.clone() },
     };
     m.stage = template.stage.clone();
     m.schema_version = template.schema_version;
     m.tool_version = template.tool_version.clone();
     m.config = template.config.clone();
-    m.input = template.input.clone();
+    m.inputs = template.inputs.clone();
     m.shards = entry.shards;
-    let stale: Vec<String> = m
-        .parts
-        .iter()
-        .filter(|(_, e)| e.shards != entry.shards)
-        .map(|(k, _)| k.clone())
-        .collect();
+    let stale: Vec<String> = m.parts.iter().filter(|(_, e)| e.shards != entry.shards).map(|(k, _)| k.clone()).collect();
     for k in stale {
         m.parts.remove(&k);
         let _ = std::fs::remove_file(dataset_dir.join(&k));

@@ -21,8 +21,8 @@ pub struct ShardContext<'a> {
     pub root: &'a Path,
     pub shard: u32,
     pub shards: u32,
-    /// The input part, for stages that read a dataset.
-    pub input: Option<PathBuf>,
+    /// The input parts, in the order of [`Stage::inputs`].
+    pub inputs: Vec<PathBuf>,
     /// Where the output part goes; the stage writes it through [`dataset::PartWriter`].
     pub output: PathBuf,
 }
@@ -33,10 +33,19 @@ pub struct ShardOutput {
     pub stats: BTreeMap<String, u64>,
 }
 
-/// A stage reads one dataset (or none) and writes one.
+impl ShardContext<'_> {
+    /// The part of input dataset `k` (the order of [`Stage::inputs`]).
+    pub fn input(&self, k: usize) -> &Path {
+        &self.inputs[k]
+    }
+}
+
+/// A stage reads its main input dataset (or none) and writes one. A few stages also read
+/// context columns of an upstream dataset (the candidates and poses in `trajectories`);
+/// those are listed after the main input and fingerprinted like it.
 pub trait Stage: Sync {
     fn name(&self) -> StageName;
-    fn input(&self) -> Option<&'static str>;
+    fn inputs(&self) -> &'static [&'static str];
     fn output(&self) -> &'static str;
     /// The configuration this stage's output depends on (hashed into the manifest).
     fn config(&self, cfg: &PipelineConfig) -> serde_json::Value;
@@ -60,17 +69,9 @@ pub enum PartOutcome {
 
 /// Parses `i/n` (0-based i).
 pub fn parse_shard(s: &str) -> Result<(u32, u32)> {
-    let (i, n) = s
-        .split_once('/')
-        .ok_or_else(|| anyhow!("--shard wants i/n (e.g. 0/8), got '{s}'"))?;
-    let i: u32 = i
-        .trim()
-        .parse()
-        .map_err(|_| anyhow!("--shard: '{i}' is not a shard index"))?;
-    let n: u32 = n
-        .trim()
-        .parse()
-        .map_err(|_| anyhow!("--shard: '{n}' is not a shard count"))?;
+    let (i, n) = s.split_once('/').ok_or_else(|| anyhow!("--shard wants i/n (e.g. 0/8), got '{s}'"))?;
+    let i: u32 = i.trim().parse().map_err(|_| anyhow!("--shard: '{i}' is not a shard index"))?;
+    let n: u32 = n.trim().parse().map_err(|_| anyhow!("--shard: '{n}' is not a shard count"))?;
     if n == 0 || i >= n {
         bail!("--shard {i}/{n}: the index must be in 0..{n}");
     }
@@ -96,12 +97,7 @@ fn config_hash(stage: &dyn Stage, cfg: &PipelineConfig) -> String {
 }
 
 /// Runs one stage over the selected shards.
-pub fn run_stage(
-    stage: &dyn Stage,
-    cfg: &PipelineConfig,
-    root: &Path,
-    opts: &RunOptions,
-) -> Result<Vec<PartOutcome>> {
+pub fn run_stage(stage: &dyn Stage, cfg: &PipelineConfig, root: &Path, opts: &RunOptions) -> Result<Vec<PartOutcome>> {
     let shards = opts.shard.map_or(cfg.shards(), |(_, n)| n);
     let selected: Vec<u32> = match opts.shard {
         Some((i, _)) => vec![i],
@@ -117,51 +113,55 @@ pub fn run_stage(
         tool_version: env!("CARGO_PKG_VERSION").to_string(),
         shards,
         config: stage.config(cfg),
-        input: stage.input().map(String::from),
+        inputs: stage.inputs().iter().map(|s| s.to_string()).collect(),
         parts: BTreeMap::new(),
     };
     let mut outcomes = Vec::new();
     for shard in selected {
-        let (input, fingerprint) = match stage.input() {
-            None => (None, "none".to_string()),
-            Some(name) => {
-                let dir = root.join(name);
-                let m = Manifest::read(&dir)?.ok_or_else(|| {
-                    anyhow!(
-                        "stage {}: input dataset {} has no manifest at {} (run its stage first)",
-                        stage.name().as_str(),
-                        name,
-                        dir.display()
-                    )
-                })?;
-                let entry = m.part(shard, shards).ok_or_else(|| {
-                    anyhow!(
-                        "stage {}: input dataset {} has no part {} (run its stage with the same shard count first)",
-                        stage.name().as_str(),
-                        name,
-                        part_name(shard, shards)
-                    )
-                })?;
-                let path = part_path(root, name, shard, shards);
-                if !path.exists() {
-                    bail!(
-                        "stage {}: {} is listed in {}'s manifest but missing",
-                        stage.name().as_str(),
-                        path.display(),
-                        name
-                    );
-                }
-                (Some(path), entry.info.sha256.clone())
+        let mut inputs = Vec::new();
+        let mut shas = Vec::new();
+        for &name in stage.inputs() {
+            let dir = root.join(name);
+            let m = Manifest::read(&dir)?.ok_or_else(|| {
+                anyhow!(
+                    "stage {}: input dataset {} has no manifest at {} (run its stage first)",
+                    stage.name().as_str(),
+                    name,
+                    dir.display()
+                )
+            })?;
+            let entry = m.part(shard, shards).ok_or_else(|| {
+                anyhow!(
+                    "stage {}: input dataset {} has no part {} (run its stage with the same shard count first)",
+                    stage.name().as_str(),
+                    name,
+                    part_name(shard, shards)
+                )
+            })?;
+            let path = part_path(root, name, shard, shards);
+            if !path.exists() {
+                bail!(
+                    "stage {}: {} is listed in {}'s manifest but missing",
+                    stage.name().as_str(),
+                    path.display(),
+                    name
+                );
             }
+            inputs.push(path);
+            shas.push(format!("{name}={}", entry.info.sha256));
+        }
+        // One input: its sha256; several: the sha256 of their list.
+        let fingerprint = match shas.len() {
+            0 => "none".to_string(),
+            1 => shas[0].split_once('=').expect("name=sha").1.to_string(),
+            _ => hex::encode(Sha256::digest(shas.join(";").as_bytes())),
         };
         let output = part_path(root, stage.output(), shard, shards);
         let label = format!("{} {}/{}", stage.name().as_str(), shard, shards);
         if !opts.force {
-            if let Some(m) = Manifest::read(&out_dir)? {
+            if let Some(m) = Manifest::read_or_warn(&out_dir) {
                 if let Some(e) = m.part(shard, shards) {
-                    let size_ok = std::fs::metadata(&output)
-                        .map(|md| md.len() == e.info.bytes)
-                        .unwrap_or(false);
+                    let size_ok = std::fs::metadata(&output).map(|md| md.len() == e.info.bytes).unwrap_or(false);
                     if e.config_hash == hash && e.input_fingerprint == fingerprint && size_ok {
                         tracing::info!("{label}: up to date, skipped ({} rows)", e.info.rows);
                         outcomes.push(PartOutcome::Skipped);
@@ -171,17 +171,9 @@ pub fn run_stage(
             }
         }
         let started = std::time::Instant::now();
-        let ctx = ShardContext {
-            config: cfg,
-            root,
-            shard,
-            shards,
-            input,
-            output: output.clone(),
-        };
-        let out = stage
-            .run_shard(&ctx)
-            .with_context(|| format!("stage {} shard {shard}/{shards}", stage.name().as_str()))?;
+        let ctx = ShardContext { config: cfg, root, shard, shards, inputs, output: output.clone() };
+        let out =
+            stage.run_shard(&ctx).with_context(|| format!("stage {} shard {shard}/{shards}", stage.name().as_str()))?;
         tracing::info!(
             "{label}: wrote {} ({} rows, {:.1} MiB) in {:.1} s",
             output.display(),

@@ -18,11 +18,7 @@ pub struct EpisodeParams {
 
 impl Default for EpisodeParams {
     fn default() -> Self {
-        EpisodeParams {
-            max_steps: 10,
-            min_spacing: 0.25,
-            max_spacing: 3.0,
-        }
+        EpisodeParams { max_steps: 10, min_spacing: 0.25, max_spacing: 3.0 }
     }
 }
 
@@ -78,13 +74,7 @@ pub fn sample_episode(house: &House, seed: u64, params: &EpisodeParams) -> Optio
         let waypoints: Vec<[f64; 3]> = points.iter().map(|&(x, z)| [x, 0.0, z]).collect();
         let headings = step_headings(start_heading, &waypoints);
         let instruction = describe(house, &path, &mut rng);
-        return Some(Episode {
-            waypoints,
-            headings,
-            geodesic_distance: length,
-            instruction,
-            rooms,
-        });
+        return Some(Episode { waypoints, headings, geodesic_distance: length, instruction, rooms });
     }
     None
 }
@@ -111,10 +101,7 @@ fn resample(path: &[(f64, f64)], params: &EpisodeParams) -> Option<Vec<(f64, f64
             let n = (len / spacing).ceil().max(1.0) as usize;
             for k in 1..=n {
                 let t = k as f64 / n as f64;
-                pts.push((
-                    w[0].0 + t * (w[1].0 - w[0].0),
-                    w[0].1 + t * (w[1].1 - w[0].1),
-                ));
+                pts.push((w[0].0 + t * (w[1].0 - w[0].0), w[0].1 + t * (w[1].1 - w[0].1)));
             }
         }
         if pts.len() <= params.max_steps as usize {
@@ -150,10 +137,7 @@ fn sample_polyline(path: &[(f64, f64)], step: f64) -> Vec<(f64, f64)> {
         let n = (len / step).ceil().max(1.0) as usize;
         for k in 1..=n {
             let t = k as f64 / n as f64;
-            out.push((
-                w[0].0 + t * (w[1].0 - w[0].0),
-                w[0].1 + t * (w[1].1 - w[0].1),
-            ));
+            out.push((w[0].0 + t * (w[1].0 - w[0].0), w[0].1 + t * (w[1].1 - w[0].1)));
         }
     }
     out
@@ -198,12 +182,8 @@ fn describe(house: &House, path: &[(f64, f64)], rng: &mut ChaCha8Rng) -> String 
             // Side of the doorway: compare the heading through it with the heading ~1 m before.
             let back = i.saturating_sub(20);
             let fwd = (i + 6).min(samples.len() - 1);
-            let h_before = heading_of(
-                samples[i].0 - samples[back].0,
-                samples[i].1 - samples[back].1,
-            );
-            let h_through =
-                heading_of(samples[fwd].0 - samples[i].0, samples[fwd].1 - samples[i].1);
+            let h_before = heading_of(samples[i].0 - samples[back].0, samples[i].1 - samples[back].1);
+            let h_through = heading_of(samples[fwd].0 - samples[i].0, samples[fwd].1 - samples[i].1);
             let mut turn = h_through - h_before;
             if turn > std::f64::consts::PI {
                 turn -= std::f64::consts::TAU;
@@ -226,9 +206,7 @@ fn describe(house: &House, path: &[(f64, f64)], rng: &mut ChaCha8Rng) -> String 
     }
     events.sort_by_key(|e| e.0);
     let mut phrases: Vec<String> = events.into_iter().map(|e| e.1).collect();
-    let goal_room = house
-        .room_at(goal.0, goal.1)
-        .map(|r| house.rooms[r].name.clone());
+    let goal_room = house.room_at(goal.0, goal.1).map(|r| house.rooms[r].name.clone());
     phrases.push(match (stop_at, goal_room) {
         (Some(k), _) => {
             let f = &house.furniture[k];
@@ -240,11 +218,7 @@ fn describe(house: &House, path: &[(f64, f64)], rng: &mut ChaCha8Rng) -> String 
     let mut text = String::new();
     for (k, p) in phrases.iter().enumerate() {
         if k > 0 {
-            text.push_str(if k + 1 == phrases.len() {
-                " and "
-            } else {
-                ", then "
-            });
+            text.push_str(if k + 1 == phrases.len() { " and " } else { ", then " });
         }
         text.push_str(p);
     }
@@ -257,13 +231,7 @@ fn describe(house: &House, path: &[(f64, f64)], rng: &mut ChaCha8Rng) -> String 
 /// reports them: 120 headings (3° bins) are scored by how far one can walk straight,
 /// then non-maximum suppression keeps the longest ones at least 45° apart. Each candidate
 /// sits at min(free distance, max) metres, and only those at ≥ min metres are kept.
-pub fn candidates(
-    house: &House,
-    position: [f64; 3],
-    heading: f64,
-    min: f64,
-    max: f64,
-) -> Vec<Candidate> {
+pub fn candidates(house: &House, position: [f64; 3], heading: f64, min: f64, max: f64) -> Vec<Candidate> {
     const BINS: usize = 120;
     const MAX_CANDIDATES: usize = 5;
     let sep = 45f64.to_radians();
@@ -292,11 +260,7 @@ pub fn candidates(
             continue;
         }
         let (fx, fz) = forward_of(heading - angle);
-        chosen.push(Candidate {
-            angle,
-            distance: d,
-            position: [p.0 + d * fx, position[1], p.1 + d * fz],
-        });
+        chosen.push(Candidate { angle, distance: d, position: [p.0 + d * fx, position[1], p.1 + d * fz] });
     }
     chosen.sort_by(|a, b| a.angle.total_cmp(&b.angle));
     chosen

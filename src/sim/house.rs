@@ -59,12 +59,7 @@ impl Rect {
         x >= self.x0 && x <= self.x1 && z >= self.z0 && z <= self.z1
     }
     pub fn expand(&self, m: f64) -> Rect {
-        Rect {
-            x0: self.x0 - m,
-            z0: self.z0 - m,
-            x1: self.x1 + m,
-            z1: self.z1 + m,
-        }
+        Rect { x0: self.x0 - m, z0: self.z0 - m, x1: self.x1 + m, z1: self.z1 + m }
     }
     pub fn overlaps(&self, o: &Rect) -> bool {
         self.x0 < o.x1 && o.x0 < self.x1 && self.z0 < o.z1 && o.z0 < self.z1
@@ -153,16 +148,8 @@ const PALETTE: [(&str, [f64; 3]); 12] = [
     ("pink", [0.92, 0.55, 0.68]),
 ];
 
-const ROOM_NAMES: [&str; 8] = [
-    "living room",
-    "kitchen",
-    "bedroom",
-    "office",
-    "bathroom",
-    "dining room",
-    "hallway",
-    "study",
-];
+const ROOM_NAMES: [&str; 8] =
+    ["living room", "kitchen", "bedroom", "office", "bathroom", "dining room", "hallway", "study"];
 
 const WALL_THICKNESS: f64 = 0.1;
 const DOOR_WIDTH: f64 = 1.0;
@@ -215,30 +202,17 @@ fn pick_colour(rng: &mut ChaCha8Rng) -> (&'static str, [f64; 3]) {
 }
 
 fn tint(c: [f64; 3], k: f64) -> [f64; 3] {
-    [
-        (c[0] * k).min(1.0),
-        (c[1] * k).min(1.0),
-        (c[2] * k).min(1.0),
-    ]
+    [(c[0] * k).min(1.0), (c[1] * k).min(1.0), (c[2] * k).min(1.0)]
 }
 
 fn pastel(rng: &mut ChaCha8Rng) -> [f64; 3] {
     let base = pick_colour(rng).1;
     let w = rng.random_range(0.45..0.7);
-    [
-        base[0] * (1.0 - w) + w,
-        base[1] * (1.0 - w) + w,
-        base[2] * (1.0 - w) + w,
-    ]
+    [base[0] * (1.0 - w) + w, base[1] * (1.0 - w) + w, base[2] * (1.0 - w) + w]
 }
 
 fn room_materials(rng: &mut ChaCha8Rng) -> (Material, Material, Material) {
-    let wall_pattern = [
-        Pattern::Stripes,
-        Pattern::Noise,
-        Pattern::Stripes,
-        Pattern::Checks,
-    ][rng.random_range(0..4)];
+    let wall_pattern = [Pattern::Stripes, Pattern::Noise, Pattern::Stripes, Pattern::Checks][rng.random_range(0..4)];
     let wall_colour = pastel(rng);
     let wall = Material {
         pattern: wall_pattern,
@@ -249,11 +223,7 @@ fn room_materials(rng: &mut ChaCha8Rng) -> (Material, Material, Material) {
     };
     let floor_pattern = [Pattern::Wood, Pattern::Checks, Pattern::Noise][rng.random_range(0..3)];
     let floor_colour = match floor_pattern {
-        Pattern::Wood => [
-            rng.random_range(0.5..0.7),
-            rng.random_range(0.33..0.45),
-            rng.random_range(0.18..0.26),
-        ],
+        Pattern::Wood => [rng.random_range(0.5..0.7), rng.random_range(0.33..0.45), rng.random_range(0.18..0.26)],
         _ => pastel(rng),
     };
     let floor = Material {
@@ -279,60 +249,27 @@ fn room_materials(rng: &mut ChaCha8Rng) -> (Material, Material, Material) {
 
 fn try_generate(seed: u64, sub: u64, params: &HouseParams) -> Option<House> {
     let mut rng = ChaCha8Rng::seed_from_u64(sub);
-    let footprint = Rect {
-        x0: 0.0,
-        z0: 0.0,
-        x1: snap(rng.random_range(8.0..13.0)),
-        z1: snap(rng.random_range(6.0..10.0)),
-    };
+    let footprint =
+        Rect { x0: 0.0, z0: 0.0, x1: snap(rng.random_range(8.0..13.0)), z1: snap(rng.random_range(6.0..10.0)) };
     // Centre the house on the world origin, as Habitat scenes roughly are.
     let (cx, cz) = (snap(footprint.width() / 2.0), snap(footprint.depth() / 2.0));
-    let footprint = Rect {
-        x0: -cx,
-        z0: -cz,
-        x1: footprint.x1 - cx,
-        z1: footprint.z1 - cz,
-    };
+    let footprint = Rect { x0: -cx, z0: -cz, x1: footprint.x1 - cx, z1: footprint.z1 - cz };
     let ceiling_height = snap(rng.random_range(2.6..2.9));
-    let n_rooms =
-        rng.random_range(params.rooms_min..=params.rooms_max.max(params.rooms_min)) as usize;
+    let n_rooms = rng.random_range(params.rooms_min..=params.rooms_max.max(params.rooms_min)) as usize;
 
     // Binary space partition: split the largest splittable rectangle until n rooms.
     let min_side = 2.4;
     let mut rects = vec![footprint];
     let mut lines = vec![
-        WallLine {
-            along_z: false,
-            c: footprint.z0,
-            a0: footprint.x0,
-            a1: footprint.x1,
-        },
-        WallLine {
-            along_z: false,
-            c: footprint.z1,
-            a0: footprint.x0,
-            a1: footprint.x1,
-        },
-        WallLine {
-            along_z: true,
-            c: footprint.x0,
-            a0: footprint.z0,
-            a1: footprint.z1,
-        },
-        WallLine {
-            along_z: true,
-            c: footprint.x1,
-            a0: footprint.z0,
-            a1: footprint.z1,
-        },
+        WallLine { along_z: false, c: footprint.z0, a0: footprint.x0, a1: footprint.x1 },
+        WallLine { along_z: false, c: footprint.z1, a0: footprint.x0, a1: footprint.x1 },
+        WallLine { along_z: true, c: footprint.x0, a0: footprint.z0, a1: footprint.z1 },
+        WallLine { along_z: true, c: footprint.x1, a0: footprint.z0, a1: footprint.z1 },
     ];
     while rects.len() < n_rooms {
         let mut order: Vec<usize> = (0..rects.len()).collect();
         order.sort_by(|&a, &b| rects[b].area().total_cmp(&rects[a].area()).then(a.cmp(&b)));
-        let Some(&i) = order
-            .iter()
-            .find(|&&i| rects[i].width().max(rects[i].depth()) >= 2.0 * min_side)
-        else {
+        let Some(&i) = order.iter().find(|&&i| rects[i].width().max(rects[i].depth()) >= 2.0 * min_side) else {
             break;
         };
         let r = rects[i];
@@ -344,55 +281,30 @@ fn try_generate(seed: u64, sub: u64, params: &HouseParams) -> Option<House> {
             let c = snap(r.x0 + frac * len);
             rects[i] = Rect { x1: c, ..r };
             rects.push(Rect { x0: c, ..r });
-            lines.push(WallLine {
-                along_z: true,
-                c,
-                a0: r.z0,
-                a1: r.z1,
-            });
+            lines.push(WallLine { along_z: true, c, a0: r.z0, a1: r.z1 });
         } else {
             let c = snap(r.z0 + frac * len);
             rects[i] = Rect { z1: c, ..r };
             rects.push(Rect { z0: c, ..r });
-            lines.push(WallLine {
-                along_z: false,
-                c,
-                a0: r.x0,
-                a1: r.x1,
-            });
+            lines.push(WallLine { along_z: false, c, a0: r.x0, a1: r.x1 });
         }
     }
 
     let mut names: Vec<&str> = ROOM_NAMES[1..].to_vec();
     names.shuffle(&mut rng);
-    let largest = (0..rects.len())
-        .max_by(|&a, &b| rects[a].area().total_cmp(&rects[b].area()).then(b.cmp(&a)))?;
+    let largest = (0..rects.len()).max_by(|&a, &b| rects[a].area().total_cmp(&rects[b].area()).then(b.cmp(&a)))?;
     let mut rooms = Vec::new();
     for (k, rect) in rects.iter().enumerate() {
-        let name = if k == largest {
-            ROOM_NAMES[0]
-        } else {
-            names.pop().unwrap_or("storage room")
-        };
+        let name = if k == largest { ROOM_NAMES[0] } else { names.pop().unwrap_or("storage room") };
         let (wall, floor, ceiling) = room_materials(&mut rng);
-        rooms.push(Room {
-            rect: *rect,
-            name: name.to_string(),
-            wall,
-            floor,
-            ceiling,
-        });
+        rooms.push(Room { rect: *rect, name: name.to_string(), wall, floor, ceiling });
     }
 
     let runs = wall_runs(&lines, &rooms);
 
     // Doors: a random spanning tree over the rooms, then maybe one extra for a loop.
     let mut candidates: Vec<usize> = (0..runs.len())
-        .filter(|&k| {
-            runs[k].neg.is_some()
-                && runs[k].pos.is_some()
-                && runs[k].a1 - runs[k].a0 >= DOOR_WIDTH + 0.6
-        })
+        .filter(|&k| runs[k].neg.is_some() && runs[k].pos.is_some() && runs[k].a1 - runs[k].a0 >= DOOR_WIDTH + 0.6)
         .collect();
     candidates.shuffle(&mut rng);
     let mut parent: Vec<usize> = (0..rooms.len()).collect();
@@ -409,9 +321,7 @@ fn try_generate(seed: u64, sub: u64, params: &HouseParams) -> Option<House> {
     for &k in &candidates {
         let (a, b) = (runs[k].neg.unwrap(), runs[k].pos.unwrap());
         let (ra, rb) = (find(&mut parent, a), find(&mut parent, b));
-        let centre = rng.random_range(
-            runs[k].a0 + 0.3 + DOOR_WIDTH / 2.0..=runs[k].a1 - 0.3 - DOOR_WIDTH / 2.0,
-        );
+        let centre = rng.random_range(runs[k].a0 + 0.3 + DOOR_WIDTH / 2.0..=runs[k].a1 - 0.3 - DOOR_WIDTH / 2.0);
         if ra != rb {
             parent[ra] = rb;
             doors.push((k, snap(centre)));
@@ -432,39 +342,21 @@ fn try_generate(seed: u64, sub: u64, params: &HouseParams) -> Option<House> {
     for room in &rooms {
         let r = room.rect;
         objects.push(Object {
-            shape: Shape::Box {
-                min: [r.x0, -0.05, r.z0],
-                max: [r.x1, 0.0, r.z1],
-            },
+            shape: Shape::Box { min: [r.x0, -0.05, r.z0], max: [r.x1, 0.0, r.z1] },
             material: room.floor,
         });
         objects.push(Object {
-            shape: Shape::Box {
-                min: [r.x0, ceiling_height, r.z0],
-                max: [r.x1, ceiling_height + 0.05, r.z1],
-            },
+            shape: Shape::Box { min: [r.x0, ceiling_height, r.z0], max: [r.x1, ceiling_height + 0.05, r.z1] },
             material: room.ceiling,
         });
     }
     let mut door_list = Vec::new();
     for (k, run) in runs.iter().enumerate() {
-        let gaps: Vec<(f64, f64)> = doors
-            .iter()
-            .filter(|(r, _)| *r == k)
-            .map(|&(_, c)| (c - DOOR_WIDTH / 2.0, c + DOOR_WIDTH / 2.0))
-            .collect();
+        let gaps: Vec<(f64, f64)> =
+            doors.iter().filter(|(r, _)| *r == k).map(|&(_, c)| (c - DOOR_WIDTH / 2.0, c + DOOR_WIDTH / 2.0)).collect();
         for &(g0, g1) in &gaps {
-            let gap = plan_rect(
-                run.line,
-                g0,
-                g1,
-                -WALL_THICKNESS / 2.0,
-                WALL_THICKNESS / 2.0,
-            );
-            door_list.push(Door {
-                gap,
-                rooms: (run.neg.unwrap(), run.pos.unwrap()),
-            });
+            let gap = plan_rect(run.line, g0, g1, -WALL_THICKNESS / 2.0, WALL_THICKNESS / 2.0);
+            door_list.push(Door { gap, rooms: (run.neg.unwrap(), run.pos.unwrap()) });
         }
         // Solid pieces between the gaps, and lintels above the gaps.
         let mut pieces = Vec::new();
@@ -486,17 +378,10 @@ fn try_generate(seed: u64, sub: u64, params: &HouseParams) -> Option<House> {
                 let Some(room) = room.or(run.neg).or(run.pos) else {
                     continue;
                 };
-                let (t0, t1) = if side < 0.0 {
-                    (-WALL_THICKNESS / 2.0, 0.0)
-                } else {
-                    (0.0, WALL_THICKNESS / 2.0)
-                };
+                let (t0, t1) = if side < 0.0 { (-WALL_THICKNESS / 2.0, 0.0) } else { (0.0, WALL_THICKNESS / 2.0) };
                 let pr = plan_rect(run.line, a0, a1, t0, t1);
                 objects.push(Object {
-                    shape: Shape::Box {
-                        min: [pr.x0, y0, pr.z0],
-                        max: [pr.x1, y1, pr.z1],
-                    },
+                    shape: Shape::Box { min: [pr.x0, y0, pr.z0], max: [pr.x1, y1, pr.z1] },
                     material: rooms[room].wall,
                 });
                 if y0 == 0.0 {
@@ -508,13 +393,10 @@ fn try_generate(seed: u64, sub: u64, params: &HouseParams) -> Option<House> {
 
     let mut furniture = Vec::new();
     for (ri, room) in rooms.iter().enumerate() {
-        let count =
-            rng.random_range(params.furniture_min..=params.furniture_max.max(params.furniture_min));
+        let count = rng.random_range(params.furniture_min..=params.furniture_max.max(params.furniture_min));
         for _ in 0..count {
             for _try in 0..40 {
-                if let Some((f, objs)) =
-                    propose_furniture(&mut rng, ri, room, &door_list, &furniture)
-                {
+                if let Some((f, objs)) = propose_furniture(&mut rng, ri, room, &door_list, &furniture) {
                     obstacles.push(f.footprint);
                     objects.extend(objs);
                     furniture.push(f);
@@ -524,19 +406,10 @@ fn try_generate(seed: u64, sub: u64, params: &HouseParams) -> Option<House> {
         }
     }
 
-    let nav = NavMap::build(
-        &footprint,
-        &rooms_rects(&rooms),
-        &obstacles,
-        params.nav_cell,
-        params.agent_radius,
-    );
+    let nav = NavMap::build(&footprint, &rooms_rects(&rooms), &obstacles, params.nav_cell, params.agent_radius);
     // Every room must be reachable; otherwise furniture cut the plan apart.
-    let reachable_rooms: std::collections::BTreeSet<usize> = nav
-        .cells()
-        .filter(|&(i, j)| nav.navigable(i, j))
-        .filter_map(|(i, j)| nav.room(i, j))
-        .collect();
+    let reachable_rooms: std::collections::BTreeSet<usize> =
+        nav.cells().filter(|&(i, j)| nav.navigable(i, j)).filter_map(|(i, j)| nav.room(i, j)).collect();
     if reachable_rooms.len() != rooms.len() {
         return None;
     }
@@ -571,19 +444,9 @@ fn snap(v: f64) -> f64 {
 /// The floor-plan rectangle of a wall stretch [a0, a1] between offsets [t0, t1] across it.
 fn plan_rect(line: WallLine, a0: f64, a1: f64, t0: f64, t1: f64) -> Rect {
     if line.along_z {
-        Rect {
-            x0: line.c + t0,
-            x1: line.c + t1,
-            z0: a0,
-            z1: a1,
-        }
+        Rect { x0: line.c + t0, x1: line.c + t1, z0: a0, z1: a1 }
     } else {
-        Rect {
-            x0: a0,
-            x1: a1,
-            z0: line.c + t0,
-            z1: line.c + t1,
-        }
+        Rect { x0: a0, x1: a1, z0: line.c + t0, z1: line.c + t1 }
     }
 }
 
@@ -597,15 +460,9 @@ fn wall_runs(lines: &[WallLine], rooms: &[Room]) -> Vec<WallRun> {
         let side_rooms = |k: usize| {
             let a = line.a0 + (k as f64 + 0.5) * step;
             let (neg, pos) = if line.along_z {
-                (
-                    room_index(rooms, line.c - probe, a),
-                    room_index(rooms, line.c + probe, a),
-                )
+                (room_index(rooms, line.c - probe, a), room_index(rooms, line.c + probe, a))
             } else {
-                (
-                    room_index(rooms, a, line.c - probe),
-                    room_index(rooms, a, line.c + probe),
-                )
+                (room_index(rooms, a, line.c - probe), room_index(rooms, a, line.c + probe))
             };
             (neg, pos)
         };
@@ -641,61 +498,25 @@ fn propose_furniture(
     placed: &[Furniture],
 ) -> Option<(Furniture, Vec<Object>)> {
     let inner = room.rect.expand(-(WALL_THICKNESS / 2.0 + 0.05));
-    let kind = [
-        FurnitureKind::Cabinet,
-        FurnitureKind::Barrel,
-        FurnitureKind::Table,
-        FurnitureKind::Shelf,
-    ][rng.random_range(0..4)];
+    let kind = [FurnitureKind::Cabinet, FurnitureKind::Barrel, FurnitureKind::Table, FurnitureKind::Shelf]
+        [rng.random_range(0..4)];
     let (colour_name, colour) = pick_colour(rng);
     let (w, d, h) = match kind {
-        FurnitureKind::Cabinet => (
-            rng.random_range(0.4..1.2),
-            rng.random_range(0.4..0.6),
-            rng.random_range(0.5..1.3),
-        ),
+        FurnitureKind::Cabinet => (rng.random_range(0.4..1.2), rng.random_range(0.4..0.6), rng.random_range(0.5..1.3)),
         FurnitureKind::Barrel => {
             let r = rng.random_range(0.18..0.35);
             (2.0 * r, 2.0 * r, rng.random_range(0.4..1.0))
         }
-        FurnitureKind::Table => (
-            rng.random_range(0.8..1.6),
-            rng.random_range(0.6..1.0),
-            rng.random_range(0.7..0.78),
-        ),
-        FurnitureKind::Shelf => (
-            rng.random_range(0.8..1.4),
-            rng.random_range(0.3..0.4),
-            rng.random_range(1.5..2.0),
-        ),
+        FurnitureKind::Table => (rng.random_range(0.8..1.6), rng.random_range(0.6..1.0), rng.random_range(0.7..0.78)),
+        FurnitureKind::Shelf => (rng.random_range(0.8..1.4), rng.random_range(0.3..0.4), rng.random_range(1.5..2.0)),
     };
     // Shelves stand against a wall; the rest anywhere.
     let (w, d, x0, z0) = if kind == FurnitureKind::Shelf {
         match rng.random_range(0..4) {
-            0 => (
-                w,
-                d,
-                rng.random_range(inner.x0..(inner.x1 - w).max(inner.x0 + 1e-6)),
-                inner.z0,
-            ),
-            1 => (
-                w,
-                d,
-                rng.random_range(inner.x0..(inner.x1 - w).max(inner.x0 + 1e-6)),
-                inner.z1 - d,
-            ),
-            2 => (
-                d,
-                w,
-                inner.x0,
-                rng.random_range(inner.z0..(inner.z1 - w).max(inner.z0 + 1e-6)),
-            ),
-            _ => (
-                d,
-                w,
-                inner.x1 - d,
-                rng.random_range(inner.z0..(inner.z1 - w).max(inner.z0 + 1e-6)),
-            ),
+            0 => (w, d, rng.random_range(inner.x0..(inner.x1 - w).max(inner.x0 + 1e-6)), inner.z0),
+            1 => (w, d, rng.random_range(inner.x0..(inner.x1 - w).max(inner.x0 + 1e-6)), inner.z1 - d),
+            2 => (d, w, inner.x0, rng.random_range(inner.z0..(inner.z1 - w).max(inner.z0 + 1e-6))),
+            _ => (d, w, inner.x1 - d, rng.random_range(inner.z0..(inner.z1 - w).max(inner.z0 + 1e-6))),
         }
     } else {
         let (w, d) = if rng.random_bool(0.5) { (w, d) } else { (d, w) };
@@ -706,27 +527,15 @@ fn propose_furniture(
             rng.random_range(inner.z0..(inner.z1 - d).max(inner.z0 + 1e-6)),
         )
     };
-    let fp = Rect {
-        x0: snap(x0),
-        z0: snap(z0),
-        x1: snap(x0) + w,
-        z1: snap(z0) + d,
-    };
-    if fp.x0 < inner.x0 - 1e-9
-        || fp.z0 < inner.z0 - 1e-9
-        || fp.x1 > inner.x1 + 1e-9
-        || fp.z1 > inner.z1 + 1e-9
-    {
+    let fp = Rect { x0: snap(x0), z0: snap(z0), x1: snap(x0) + w, z1: snap(z0) + d };
+    if fp.x0 < inner.x0 - 1e-9 || fp.z0 < inner.z0 - 1e-9 || fp.x1 > inner.x1 + 1e-9 || fp.z1 > inner.z1 + 1e-9 {
         return None;
     }
     // Keep doorways and a walkway around other furniture clear.
     if doors.iter().any(|door| door.gap.expand(1.1).overlaps(&fp)) {
         return None;
     }
-    if placed
-        .iter()
-        .any(|f| f.footprint.expand(0.75).overlaps(&fp))
-    {
+    if placed.iter().any(|f| f.footprint.expand(0.75).overlaps(&fp)) {
         return None;
     }
     let mut objects = Vec::new();
@@ -745,29 +554,16 @@ fn propose_furniture(
         seed: rng.random(),
     };
     let bx = |x0: f64, y0: f64, z0: f64, x1: f64, y1: f64, z1: f64, m: Material| Object {
-        shape: Shape::Box {
-            min: [x0, y0, z0],
-            max: [x1, y1, z1],
-        },
+        shape: Shape::Box { min: [x0, y0, z0], max: [x1, y1, z1] },
         material: m,
     };
     match kind {
         FurnitureKind::Cabinet => objects.push(bx(fp.x0, 0.0, fp.z0, fp.x1, h, fp.z1, solid)),
         FurnitureKind::Barrel => {
             let (cx, cz) = fp.centre();
-            let stripes = Material {
-                pattern: Pattern::Stripes,
-                period: 0.1,
-                ..solid
-            };
+            let stripes = Material { pattern: Pattern::Stripes, period: 0.1, ..solid };
             objects.push(Object {
-                shape: Shape::Cylinder {
-                    x: cx,
-                    z: cz,
-                    radius: w / 2.0,
-                    y0: 0.0,
-                    y1: h,
-                },
+                shape: Shape::Cylinder { x: cx, z: cz, radius: w / 2.0, y0: 0.0, y1: h },
                 material: stripes,
             });
         }
@@ -775,12 +571,7 @@ fn propose_furniture(
             let top = 0.04;
             let leg = 0.06;
             objects.push(bx(fp.x0, h - top, fp.z0, fp.x1, h, fp.z1, wood));
-            for (lx, lz) in [
-                (fp.x0, fp.z0),
-                (fp.x1 - leg, fp.z0),
-                (fp.x0, fp.z1 - leg),
-                (fp.x1 - leg, fp.z1 - leg),
-            ] {
+            for (lx, lz) in [(fp.x0, fp.z0), (fp.x1 - leg, fp.z0), (fp.x0, fp.z1 - leg), (fp.x1 - leg, fp.z1 - leg)] {
                 objects.push(bx(lx, 0.0, lz, lx + leg, h - top, lz + leg, solid));
             }
         }
@@ -815,14 +606,5 @@ fn propose_furniture(
             objects.push(back);
         }
     }
-    Some((
-        Furniture {
-            kind,
-            colour: colour_name,
-            room: room_index,
-            footprint: fp,
-            height: h,
-        },
-        objects,
-    ))
+    Some((Furniture { kind, colour: colour_name, room: room_index, footprint: fp, height: h }, objects))
 }

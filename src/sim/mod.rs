@@ -39,11 +39,7 @@ pub struct Rig {
 
 impl Rig {
     pub fn pose(&self, agent_position: [f64; 3], agent_heading: f64, view: u32) -> Pose {
-        let p = Vector3::new(
-            agent_position[0],
-            agent_position[1] + self.camera_height,
-            agent_position[2],
-        );
+        let p = Vector3::new(agent_position[0], agent_position[1] + self.camera_height, agent_position[2]);
         Pose::from_heading(p, view_heading(agent_heading, view, self.views))
     }
 }
@@ -54,12 +50,9 @@ pub fn render_view(scene: &Scene, pose: &Pose, intr: &Intrinsics, max_depth: f64
     let (w, h) = (intr.width as usize, intr.height as usize);
     let mut rgb = vec![0u8; w * h * 3];
     let mut depth = vec![0f32; w * h];
-    rgb.par_chunks_mut(w * 3)
-        .zip(depth.par_chunks_mut(w))
-        .enumerate()
-        .for_each(|(i, (rgb_row, depth_row))| {
-            render_row(scene, pose, intr, max_depth, i, rgb_row, depth_row);
-        });
+    rgb.par_chunks_mut(w * 3).zip(depth.par_chunks_mut(w)).enumerate().for_each(|(i, (rgb_row, depth_row))| {
+        render_row(scene, pose, intr, max_depth, i, rgb_row, depth_row);
+    });
     View { rgb, depth }
 }
 
@@ -94,34 +87,16 @@ fn render_row(
 }
 
 /// Renders all views of the panorama at an agent pose (rows of every view in parallel).
-pub fn render_panorama(
-    scene: &Scene,
-    rig: &Rig,
-    agent_position: [f64; 3],
-    agent_heading: f64,
-) -> Vec<View> {
+pub fn render_panorama(scene: &Scene, rig: &Rig, agent_position: [f64; 3], agent_heading: f64) -> Vec<View> {
     let intr = rig.intrinsics;
     let (w, h) = (intr.width as usize, intr.height as usize);
-    let poses: Vec<Pose> = (0..rig.views)
-        .map(|v| rig.pose(agent_position, agent_heading, v))
-        .collect();
+    let poses: Vec<Pose> = (0..rig.views).map(|v| rig.pose(agent_position, agent_heading, v)).collect();
     let mut rgb = vec![0u8; rig.views as usize * w * h * 3];
     let mut depth = vec![0f32; rig.views as usize * w * h];
-    rgb.par_chunks_mut(w * 3)
-        .zip(depth.par_chunks_mut(w))
-        .enumerate()
-        .for_each(|(row, (rgb_row, depth_row))| {
-            let (v, i) = (row / h, row % h);
-            render_row(
-                scene,
-                &poses[v],
-                &intr,
-                rig.max_depth,
-                i,
-                rgb_row,
-                depth_row,
-            );
-        });
+    rgb.par_chunks_mut(w * 3).zip(depth.par_chunks_mut(w)).enumerate().for_each(|(row, (rgb_row, depth_row))| {
+        let (v, i) = (row / h, row % h);
+        render_row(scene, &poses[v], &intr, rig.max_depth, i, rgb_row, depth_row);
+    });
     (0..rig.views as usize)
         .map(|v| View {
             rgb: rgb[v * w * h * 3..(v + 1) * w * h * 3].to_vec(),

@@ -21,13 +21,7 @@ impl NavMap {
     /// Cells whose centre lies in a room and keeps `radius` from every obstacle footprint;
     /// only the largest 8-connected component is kept, so any two navigable cells are
     /// joined by a path.
-    pub fn build(
-        footprint: &Rect,
-        rooms: &[Rect],
-        obstacles: &[Rect],
-        cell: f64,
-        radius: f64,
-    ) -> NavMap {
+    pub fn build(footprint: &Rect, rooms: &[Rect], obstacles: &[Rect], cell: f64, radius: f64) -> NavMap {
         let nx = (footprint.width() / cell).ceil() as usize;
         let nz = (footprint.depth() / cell).ceil() as usize;
         let mut map = NavMap {
@@ -43,8 +37,7 @@ impl NavMap {
             let (x, z) = map.centre(i, j);
             let room = rooms.iter().position(|r| r.contains(x, z));
             map.room[j * nx + i] = room.map_or(-1, |r| r as i32);
-            map.navigable[j * nx + i] =
-                room.is_some() && obstacles.iter().all(|o| o.distance(x, z) >= radius);
+            map.navigable[j * nx + i] = room.is_some() && obstacles.iter().all(|o| o.distance(x, z) >= radius);
         }
         map.keep_largest_component();
         map
@@ -55,10 +48,7 @@ impl NavMap {
     }
 
     pub fn centre(&self, i: usize, j: usize) -> (f64, f64) {
-        (
-            self.x0 + (i as f64 + 0.5) * self.cell,
-            self.z0 + (j as f64 + 0.5) * self.cell,
-        )
+        (self.x0 + (i as f64 + 0.5) * self.cell, self.z0 + (j as f64 + 0.5) * self.cell)
     }
 
     pub fn cell_of(&self, x: f64, z: f64) -> Option<(usize, usize)> {
@@ -80,27 +70,16 @@ impl NavMap {
     }
 
     pub fn is_navigable_at(&self, x: f64, z: f64) -> bool {
-        self.cell_of(x, z)
-            .is_some_and(|(i, j)| self.navigable(i, j))
+        self.cell_of(x, z).is_some_and(|(i, j)| self.navigable(i, j))
     }
 
     pub fn navigable_cells(&self) -> Vec<(usize, usize)> {
-        self.cells()
-            .filter(|&(i, j)| self.navigable(i, j))
-            .collect()
+        self.cells().filter(|&(i, j)| self.navigable(i, j)).collect()
     }
 
     fn neighbours(&self, i: usize, j: usize) -> impl Iterator<Item = (usize, usize, u32)> + '_ {
-        const STEPS: [(i64, i64, u32); 8] = [
-            (1, 0, 10),
-            (-1, 0, 10),
-            (0, 1, 10),
-            (0, -1, 10),
-            (1, 1, 14),
-            (1, -1, 14),
-            (-1, 1, 14),
-            (-1, -1, 14),
-        ];
+        const STEPS: [(i64, i64, u32); 8] =
+            [(1, 0, 10), (-1, 0, 10), (0, 1, 10), (0, -1, 10), (1, 1, 14), (1, -1, 14), (-1, 1, 14), (-1, -1, 14)];
         STEPS.iter().filter_map(move |&(di, dj, cost)| {
             let (ni, nj) = (i as i64 + di, j as i64 + dj);
             if ni < 0 || nj < 0 || ni >= self.nx as i64 || nj >= self.nz as i64 {
@@ -152,10 +131,7 @@ impl NavMap {
         }
         let idx = |i: usize, j: usize| j * self.nx + i;
         let h = |i: usize, j: usize| {
-            let (dx, dz) = (
-                (i as i64 - to.0 as i64).unsigned_abs(),
-                (j as i64 - to.1 as i64).unsigned_abs(),
-            );
+            let (dx, dz) = ((i as i64 - to.0 as i64).unsigned_abs(), (j as i64 - to.1 as i64).unsigned_abs());
             (10 * dx.max(dz) + 4 * dx.min(dz)) as u32
         };
         let mut dist = vec![u32::MAX; self.nx * self.nz];
@@ -190,12 +166,7 @@ impl NavMap {
             cells.push(prev[*cells.last().unwrap()]);
         }
         cells.reverse();
-        Some(
-            cells
-                .into_iter()
-                .map(|k| self.centre(k % self.nx, k / self.nx))
-                .collect(),
-        )
+        Some(cells.into_iter().map(|k| self.centre(k % self.nx, k / self.nx)).collect())
     }
 
     /// Whether the straight segment between two floor points stays on navigable cells.
@@ -249,7 +220,5 @@ impl NavMap {
 
 /// Length of a floor polyline.
 pub fn polyline_length(path: &[(f64, f64)]) -> f64 {
-    path.windows(2)
-        .map(|w| ((w[1].0 - w[0].0).powi(2) + (w[1].1 - w[0].1).powi(2)).sqrt())
-        .sum()
+    path.windows(2).map(|w| ((w[1].0 - w[0].0).powi(2) + (w[1].1 - w[0].1).powi(2)).sqrt()).sum()
 }

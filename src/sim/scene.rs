@@ -10,49 +10,24 @@ pub enum Shape {
     /// An axis-aligned box.
     Box { min: [f64; 3], max: [f64; 3] },
     /// A capped cylinder with a vertical axis through (x, z), from y0 to y1.
-    Cylinder {
-        x: f64,
-        z: f64,
-        radius: f64,
-        y0: f64,
-        y1: f64,
-    },
+    Cylinder { x: f64, z: f64, radius: f64, y0: f64, y1: f64 },
 }
 
 impl Shape {
     pub fn bounds(&self) -> Aabb {
         match *self {
             Shape::Box { min, max } => Aabb { min, max },
-            Shape::Cylinder {
-                x,
-                z,
-                radius,
-                y0,
-                y1,
-            } => Aabb {
-                min: [x - radius, y0, z - radius],
-                max: [x + radius, y1, z + radius],
-            },
+            Shape::Cylinder { x, z, radius, y0, y1 } => {
+                Aabb { min: [x - radius, y0, z - radius], max: [x + radius, y1, z + radius] }
+            }
         }
     }
 
     /// Nearest hit with parameter in (t_min, t_max): (t, outward normal).
-    pub fn intersect(
-        &self,
-        o: [f64; 3],
-        d: [f64; 3],
-        t_min: f64,
-        t_max: f64,
-    ) -> Option<(f64, [f64; 3])> {
+    pub fn intersect(&self, o: [f64; 3], d: [f64; 3], t_min: f64, t_max: f64) -> Option<(f64, [f64; 3])> {
         match *self {
             Shape::Box { min, max } => intersect_box(&min, &max, o, d, t_min, t_max),
-            Shape::Cylinder {
-                x,
-                z,
-                radius,
-                y0,
-                y1,
-            } => intersect_cylinder(x, z, radius, y0, y1, o, d, t_min, t_max),
+            Shape::Cylinder { x, z, radius, y0, y1 } => intersect_cylinder(x, z, radius, y0, y1, o, d, t_min, t_max),
         }
     }
 }
@@ -163,10 +138,7 @@ pub struct Aabb {
 
 impl Aabb {
     fn empty() -> Self {
-        Aabb {
-            min: [f64::INFINITY; 3],
-            max: [f64::NEG_INFINITY; 3],
-        }
+        Aabb { min: [f64::INFINITY; 3], max: [f64::NEG_INFINITY; 3] }
     }
     fn grow(&mut self, b: &Aabb) {
         for a in 0..3 {
@@ -219,16 +191,8 @@ impl Node {
 
 #[derive(Debug, Clone)]
 enum Node {
-    Leaf {
-        bounds: Aabb,
-        first: usize,
-        count: usize,
-    },
-    Inner {
-        bounds: Aabb,
-        left: usize,
-        right: usize,
-    },
+    Leaf { bounds: Aabb, first: usize, count: usize },
+    Inner { bounds: Aabb, left: usize, right: usize },
 }
 
 /// Objects with a BVH over them, and their lighting.
@@ -248,21 +212,9 @@ impl Scene {
     /// Shaded colour and hit parameter of a ray, or None when it leaves the scene.
     pub fn trace(&self, o: [f64; 3], d: [f64; 3], t_max: f64) -> Option<(f64, [f64; 3])> {
         let hit = self.intersect(o, d, 1e-6, t_max)?;
-        let p = [
-            o[0] + hit.t * d[0],
-            o[1] + hit.t * d[1],
-            o[2] + hit.t * d[2],
-        ];
+        let p = [o[0] + hit.t * d[0], o[1] + hit.t * d[1], o[2] + hit.t * d[2]];
         let mat = &self.objects[hit.object].material;
-        Some((
-            hit.t,
-            super::texture::shade(
-                mat.albedo(p, hit.normal),
-                hit.normal,
-                self.light,
-                self.ambient,
-            ),
-        ))
+        Some((hit.t, super::texture::shade(mat.albedo(p, hit.normal), hit.normal, self.light, self.ambient)))
     }
 
     pub fn new(objects: Vec<Object>, light: [f64; 3], ambient: f64) -> Self {
@@ -272,34 +224,18 @@ impl Scene {
         if !objects.is_empty() {
             build(&bounds, &mut order, 0, objects.len(), &mut nodes);
         }
-        Scene {
-            objects,
-            light,
-            ambient,
-            order,
-            nodes,
-        }
+        Scene { objects, light, ambient, order, nodes }
     }
 
     /// The same answer as [`Scene::intersect`] by testing every object: the reference the
     /// BVH is checked and benchmarked against.
-    pub fn intersect_linear(
-        &self,
-        o: [f64; 3],
-        d: [f64; 3],
-        t_min: f64,
-        t_max: f64,
-    ) -> Option<Hit> {
+    pub fn intersect_linear(&self, o: [f64; 3], d: [f64; 3], t_min: f64, t_max: f64) -> Option<Hit> {
         let mut best: Option<Hit> = None;
         let mut limit = t_max;
         for (idx, obj) in self.objects.iter().enumerate() {
             if let Some((t, normal)) = obj.shape.intersect(o, d, t_min, limit) {
                 limit = t;
-                best = Some(Hit {
-                    t,
-                    normal,
-                    object: idx,
-                });
+                best = Some(Hit { t, normal, object: idx });
             }
         }
         best
@@ -326,15 +262,9 @@ impl Scene {
             match self.nodes[node] {
                 Node::Leaf { first, count, .. } => {
                     for &idx in &self.order[first..first + count] {
-                        if let Some((t, normal)) =
-                            self.objects[idx].shape.intersect(o, d, t_min, limit)
-                        {
+                        if let Some((t, normal)) = self.objects[idx].shape.intersect(o, d, t_min, limit) {
                             limit = t;
-                            best = Some(Hit {
-                                t,
-                                normal,
-                                object: idx,
-                            });
+                            best = Some(Hit { t, normal, object: idx });
                         }
                     }
                 }
@@ -345,11 +275,7 @@ impl Scene {
                     let tr = self.nodes[right].bounds().hit(&o, &inv, limit);
                     match (tl, tr) {
                         (Some(a), Some(b)) => {
-                            let (near, far) = if a <= b {
-                                ((left, a), (right, b))
-                            } else {
-                                ((right, b), (left, a))
-                            };
+                            let (near, far) = if a <= b { ((left, a), (right, b)) } else { ((right, b), (left, a)) };
                             stack[sp] = far;
                             stack[sp + 1] = near;
                             sp += 2;
@@ -371,61 +297,36 @@ impl Scene {
     }
 }
 
-fn build(
-    bounds: &[Aabb],
-    order: &mut [usize],
-    first: usize,
-    count: usize,
-    nodes: &mut Vec<Node>,
-) -> usize {
+fn build(bounds: &[Aabb], order: &mut [usize], first: usize, count: usize, nodes: &mut Vec<Node>) -> usize {
     let mut b = Aabb::empty();
     for &i in &order[first..first + count] {
         b.grow(&bounds[i]);
     }
     let me = nodes.len();
     if count <= LEAF_SIZE {
-        nodes.push(Node::Leaf {
-            bounds: b,
-            first,
-            count,
-        });
+        nodes.push(Node::Leaf { bounds: b, first, count });
         return me;
     }
     // Median split along the axis where the centres spread most.
     let mut axis = 0;
     let mut spread = -1.0;
     for a in 0..3 {
-        let (lo, hi) = order[first..first + count].iter().fold(
-            (f64::INFINITY, f64::NEG_INFINITY),
-            |(lo, hi), &i| {
-                let c = bounds[i].centre(a);
-                (lo.min(c), hi.max(c))
-            },
-        );
+        let (lo, hi) = order[first..first + count].iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &i| {
+            let c = bounds[i].centre(a);
+            (lo.min(c), hi.max(c))
+        });
         if hi - lo > spread {
             spread = hi - lo;
             axis = a;
         }
     }
-    order[first..first + count].sort_by(|&i, &j| {
-        bounds[i]
-            .centre(axis)
-            .total_cmp(&bounds[j].centre(axis))
-            .then(i.cmp(&j))
-    });
-    nodes.push(Node::Leaf {
-        bounds: b,
-        first,
-        count,
-    }); // placeholder, replaced below
+    order[first..first + count]
+        .sort_by(|&i, &j| bounds[i].centre(axis).total_cmp(&bounds[j].centre(axis)).then(i.cmp(&j)));
+    nodes.push(Node::Leaf { bounds: b, first, count }); // placeholder, replaced below
     let half = count / 2;
     let left = build(bounds, order, first, half, nodes);
     let right = build(bounds, order, first + half, count - half, nodes);
-    nodes[me] = Node::Inner {
-        bounds: b,
-        left,
-        right,
-    };
+    nodes[me] = Node::Inner { bounds: b, left, right };
     me
 }
 
@@ -435,10 +336,7 @@ mod tests {
     use crate::sim::texture::Material;
 
     fn boxed(min: [f64; 3], max: [f64; 3]) -> Object {
-        Object {
-            shape: Shape::Box { min, max },
-            material: Material::flat([0.5; 3]),
-        }
+        Object { shape: Shape::Box { min, max }, material: Material::flat([0.5; 3]) }
     }
 
     #[test]
@@ -449,31 +347,18 @@ mod tests {
             let z = (i / 7) as f64 * 1.1;
             if i % 3 == 0 {
                 objects.push(Object {
-                    shape: Shape::Cylinder {
-                        x,
-                        z,
-                        radius: 0.3,
-                        y0: 0.0,
-                        y1: 1.0 + (i % 4) as f64 * 0.2,
-                    },
+                    shape: Shape::Cylinder { x, z, radius: 0.3, y0: 0.0, y1: 1.0 + (i % 4) as f64 * 0.2 },
                     material: Material::flat([0.5; 3]),
                 });
             } else {
-                objects.push(boxed(
-                    [x, 0.0, z],
-                    [x + 0.5, 0.4 + i as f64 * 0.05, z + 0.6],
-                ));
+                objects.push(boxed([x, 0.0, z], [x + 0.5, 0.4 + i as f64 * 0.05, z + 0.6]));
             }
         }
         let scene = Scene::new(objects.clone(), [0.0, 1.0, 0.0], 0.5);
         for k in 0..500 {
             let a = k as f64 * 0.137;
             let o = [3.0 + a.sin(), 2.5, -2.0 + a.cos()];
-            let d = [
-                a.cos() * 0.7,
-                -0.3 - 0.2 * (a * 3.0).sin(),
-                0.9 + 0.3 * a.sin(),
-            ];
+            let d = [a.cos() * 0.7, -0.3 - 0.2 * (a * 3.0).sin(), 0.9 + 0.3 * a.sin()];
             let fast = scene.intersect(o, d, 1e-9, 100.0).map(|h| h.t);
             let slow = scene.intersect_linear(o, d, 1e-9, 100.0).map(|h| h.t);
             assert_eq!(fast, slow, "ray {k}");
@@ -482,20 +367,10 @@ mod tests {
 
     #[test]
     fn cylinder_side_and_cap() {
-        let s = Shape::Cylinder {
-            x: 0.0,
-            z: 0.0,
-            radius: 1.0,
-            y0: 0.0,
-            y1: 2.0,
-        };
-        let (t, n) = s
-            .intersect([-5.0, 1.0, 0.0], [1.0, 0.0, 0.0], 0.0, 100.0)
-            .unwrap();
+        let s = Shape::Cylinder { x: 0.0, z: 0.0, radius: 1.0, y0: 0.0, y1: 2.0 };
+        let (t, n) = s.intersect([-5.0, 1.0, 0.0], [1.0, 0.0, 0.0], 0.0, 100.0).unwrap();
         assert!((t - 4.0).abs() < 1e-12 && (n[0] + 1.0).abs() < 1e-12);
-        let (t, n) = s
-            .intersect([0.2, 5.0, 0.1], [0.0, -1.0, 0.0], 0.0, 100.0)
-            .unwrap();
+        let (t, n) = s.intersect([0.2, 5.0, 0.1], [0.0, -1.0, 0.0], 0.0, 100.0).unwrap();
         assert!((t - 3.0).abs() < 1e-12 && (n[1] - 1.0).abs() < 1e-12);
     }
 }

@@ -29,13 +29,7 @@ pub struct Material {
 
 impl Material {
     pub fn flat(colour: [f64; 3]) -> Self {
-        Material {
-            pattern: Pattern::Flat,
-            primary: colour,
-            secondary: colour,
-            period: 1.0,
-            seed: 0,
-        }
+        Material { pattern: Pattern::Flat, primary: colour, secondary: colour, period: 1.0, seed: 0 }
     }
 
     /// Albedo at world point `p` on a face with normal `n`.
@@ -136,30 +130,15 @@ mod tests {
 
     #[test]
     fn patterns_differ() {
-        let m = |p| Material {
-            pattern: p,
-            primary: [0.9; 3],
-            secondary: [0.1; 3],
-            period: 0.3,
-            seed: 3,
-        };
+        let m = |p| Material { pattern: p, primary: [0.9; 3], secondary: [0.1; 3], period: 0.3, seed: 3 };
         let sample = |mat: Material| -> Vec<f64> {
-            (0..64)
-                .map(|k| mat.albedo([k as f64 * 0.07, 1.0, 0.31 * k as f64], [0.0, 0.0, 1.0])[0])
-                .collect()
+            (0..64).map(|k| mat.albedo([k as f64 * 0.07, 1.0, 0.31 * k as f64], [0.0, 0.0, 1.0])[0]).collect()
         };
         let flat = sample(m(Pattern::Flat));
         assert!(flat.iter().all(|&v| v == 0.9));
-        for p in [
-            Pattern::Stripes,
-            Pattern::Checks,
-            Pattern::Noise,
-            Pattern::Wood,
-        ] {
+        for p in [Pattern::Stripes, Pattern::Checks, Pattern::Noise, Pattern::Wood] {
             let s = sample(m(p));
-            let (lo, hi) = s
-                .iter()
-                .fold((1.0f64, 0.0f64), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+            let (lo, hi) = s.iter().fold((1.0f64, 0.0f64), |(lo, hi), &v| (lo.min(v), hi.max(v)));
             assert!(hi - lo > 0.3, "{p:?} has no contrast");
         }
     }

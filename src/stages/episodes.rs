@@ -42,24 +42,14 @@ pub fn plan_scene(cfg: &PipelineConfig, k: u32, house: &House) -> Result<Vec<Pla
     for j in 0..cfg.simulator.episodes_per_scene as u32 {
         // A few seeds per episode slot: a small house can fail to fit a path in max_steps.
         let episode = (0..64u32)
-            .find_map(|attempt| {
-                sample_episode(
-                    house,
-                    sim::scene_seed(house.seed, 1000 + j * 64 + attempt),
-                    &params,
-                )
-            })
+            .find_map(|attempt| sample_episode(house, sim::scene_seed(house.seed, 1000 + j * 64 + attempt), &params))
             .ok_or_else(|| {
                 anyhow!(
                     "scene {scene_id}: no episode fits simulator.max_steps = {} (raise it)",
                     cfg.simulator.max_steps
                 )
             })?;
-        out.push(PlannedEpisode {
-            episode_id: sim::episode_id(&scene_id, j),
-            scene_id: scene_id.clone(),
-            episode,
-        });
+        out.push(PlannedEpisode { episode_id: sim::episode_id(&scene_id, j), scene_id: scene_id.clone(), episode });
     }
     Ok(out)
 }
@@ -68,8 +58,8 @@ impl Stage for EpisodesStage {
     fn name(&self) -> StageName {
         StageName::Episodes
     }
-    fn input(&self) -> Option<&'static str> {
-        None
+    fn inputs(&self) -> &'static [&'static str] {
+        &[]
     }
     fn output(&self) -> &'static str {
         "episodes"
@@ -95,10 +85,7 @@ impl Stage for EpisodesStage {
         let batch = episodes_batch(&mine, cfg, writer.schema())?;
         writer.write(&batch)?;
         let info = writer.finish()?;
-        Ok(ShardOutput {
-            info,
-            stats: [("episodes".to_string(), mine.len() as u64)].into(),
-        })
+        Ok(ShardOutput { info, stats: [("episodes".to_string(), mine.len() as u64)].into() })
     }
 }
 
@@ -117,10 +104,8 @@ fn episodes_batch(
     };
     let path_type = spec_type(spec, "reference_path");
     let lengths: Vec<usize> = eps.iter().map(|e| e.episode.waypoints.len()).collect();
-    let flat: Vec<f32> = eps
-        .iter()
-        .flat_map(|e| e.episode.waypoints.iter().flat_map(|w| w.map(|v| v as f32)))
-        .collect();
+    let flat: Vec<f32> =
+        eps.iter().flat_map(|e| e.episode.waypoints.iter().flat_map(|w| w.map(|v| v as f32))).collect();
     let points = fixed_size_list(item_type(path_type), Arc::new(Float32Array::from(flat)))?;
     let columns: Vec<ArrayRef> = vec![
         strings(&|e| e.episode_id.clone()),
@@ -129,22 +114,12 @@ fn episodes_batch(
         strings(&|e| e.episode.instruction.clone()),
         list(path_type, &lengths, points)?,
         point3(&|e| e.episode.waypoints[0], "start_position")?,
-        Arc::new(Float32Array::from_iter_values(
-            eps.iter().map(|e| e.episode.headings[0] as f32),
-        )),
+        Arc::new(Float32Array::from_iter_values(eps.iter().map(|e| e.episode.headings[0] as f32))),
         point3(&|e| *e.episode.waypoints.last().unwrap(), "goal_position")?,
-        Arc::new(Float32Array::from_iter_values(
-            eps.iter().map(|_| cfg.simulator.goal_radius as f32),
-        )),
-        Arc::new(Float32Array::from_iter_values(
-            eps.iter().map(|e| e.episode.geodesic_distance as f32),
-        )),
-        Arc::new(UInt32Array::from_iter_values(
-            eps.iter().map(|e| e.episode.waypoints.len() as u32),
-        )),
+        Arc::new(Float32Array::from_iter_values(eps.iter().map(|_| cfg.simulator.goal_radius as f32))),
+        Arc::new(Float32Array::from_iter_values(eps.iter().map(|e| e.episode.geodesic_distance as f32))),
+        Arc::new(UInt32Array::from_iter_values(eps.iter().map(|e| e.episode.waypoints.len() as u32))),
     ];
-    debug_assert!(eps
-        .iter()
-        .all(|e| step_headings(e.episode.headings[0], &e.episode.waypoints) == e.episode.headings));
+    debug_assert!(eps.iter().all(|e| step_headings(e.episode.headings[0], &e.episode.waypoints) == e.episode.headings));
     Ok(RecordBatch::try_new(schema, columns)?)
 }

@@ -1,8 +1,12 @@
 //! One module per stage; each reads one dataset (or none) and writes one.
 
 pub mod episodes;
+pub mod gaussians;
 pub mod project;
+pub mod quality;
+pub mod render;
 pub mod simulate;
+pub mod stq;
 
 use crate::pipeline::{Stage, StageName};
 
@@ -11,5 +15,9 @@ pub fn stage(name: StageName) -> &'static dyn Stage {
         StageName::Episodes => &episodes::EpisodesStage,
         StageName::Simulate => &simulate::SimulateStage,
         StageName::Project => &project::ProjectStage,
+        StageName::Stq => &stq::StqStage,
+        StageName::Gaussians => &gaussians::GaussiansStage,
+        StageName::Render => &render::RenderStage,
+        StageName::Quality => &quality::QualityStage,
     }
 }

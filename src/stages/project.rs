@@ -60,8 +60,7 @@ pub fn project_view(v: &ViewRow, max_depth: f64) -> (StepPoints, u64) {
             let p = pixel_to_world(&v.intrinsics, &v.pose, j, i, d as f64);
             out.view.push(v.view);
             out.xyz.push([p.x as f32, p.y as f32, p.z as f32]);
-            out.rgb
-                .push([v.rgb[3 * k], v.rgb[3 * k + 1], v.rgb[3 * k + 2]]);
+            out.rgb.push([v.rgb[3 * k], v.rgb[3 * k + 1], v.rgb[3 * k + 2]]);
         }
     }
     (out, invalid)
@@ -94,13 +93,8 @@ pub fn voxel_downsample(points: &StepPoints, size: f64) -> StepPoints {
     let mut out = StepPoints::default();
     for (sum, col, view, n) in acc {
         let nf = n as f64;
-        out.xyz.push([
-            (sum[0] / nf) as f32,
-            (sum[1] / nf) as f32,
-            (sum[2] / nf) as f32,
-        ]);
-        out.rgb
-            .push([0, 1, 2].map(|c| ((col[c] as f64 / nf).round()) as u8));
+        out.xyz.push([(sum[0] / nf) as f32, (sum[1] / nf) as f32, (sum[2] / nf) as f32]);
+        out.rgb.push([0, 1, 2].map(|c| ((col[c] as f64 / nf).round()) as u8));
         out.view.push(view);
     }
     out
@@ -110,8 +104,8 @@ impl Stage for ProjectStage {
     fn name(&self) -> StageName {
         StageName::Project
     }
-    fn input(&self) -> Option<&'static str> {
-        Some("trajectories")
+    fn inputs(&self) -> &'static [&'static str] {
+        &["trajectories"]
     }
     fn output(&self) -> &'static str {
         "point_cloud"
@@ -122,17 +116,13 @@ impl Stage for ProjectStage {
 
     fn run_shard(&self, ctx: &ShardContext) -> Result<ShardOutput> {
         let cfg = ctx.config;
-        let input = ctx.input.as_deref().expect("project reads trajectories");
+        let input = ctx.input(0);
         let in_spec = dataset::spec("trajectories")?;
         let out_spec = dataset::spec("point_cloud")?;
         let total_rows = parquet_rows(input)?;
         let reader = open_part(input, in_spec, cfg.camera.views as usize)?;
         let mut writer = PartWriter::create(&ctx.output, out_spec, 1 << 20)?;
-        let mut progress = Progress::new(
-            format!("project {}/{}", ctx.shard, ctx.shards),
-            total_rows,
-            "views",
-        );
+        let mut progress = Progress::new(format!("project {}/{}", ctx.shard, ctx.shards), total_rows, "views");
         let max_depth = cfg.camera.max_depth;
         let voxel = cfg.project.voxel_size;
 
@@ -141,32 +131,26 @@ impl Stage for ProjectStage {
         let mut invalid_total = 0u64;
         let mut raw_points = 0u64;
         let mut last_key: Option<(String, u32, u32)> = None;
-        let flush = |group: &mut Vec<ViewRow>,
-                     writer: &mut PartWriter,
-                     invalid_total: &mut u64,
-                     raw: &mut u64|
-         -> Result<()> {
-            if group.is_empty() {
-                return Ok(());
-            }
-            let parts: Vec<(StepPoints, u64)> = group
-                .par_iter()
-                .map(|v| project_view(v, max_depth))
-                .collect();
-            let mut pts = StepPoints::default();
-            for (p, inv) in parts {
-                *invalid_total += inv;
-                pts.extend(p);
-            }
-            *raw += pts.len() as u64;
-            if voxel > 0.0 {
-                pts = voxel_downsample(&pts, voxel);
-            }
-            let batch = points_batch(writer.schema(), &group[0].episode_id, group[0].step, &pts)?;
-            writer.write(&batch)?;
-            group.clear();
-            Ok(())
-        };
+        let flush =
+            |group: &mut Vec<ViewRow>, writer: &mut PartWriter, invalid_total: &mut u64, raw: &mut u64| -> Result<()> {
+                if group.is_empty() {
+                    return Ok(());
+                }
+                let parts: Vec<(StepPoints, u64)> = group.par_iter().map(|v| project_view(v, max_depth)).collect();
+                let mut pts = StepPoints::default();
+                for (p, inv) in parts {
+                    *invalid_total += inv;
+                    pts.extend(p);
+                }
+                *raw += pts.len() as u64;
+                if voxel > 0.0 {
+                    pts = voxel_downsample(&pts, voxel);
+                }
+                let batch = points_batch(writer.schema(), &group[0].episode_id, group[0].step, &pts)?;
+                writer.write(&batch)?;
+                group.clear();
+                Ok(())
+            };
         for batch in reader {
             let batch = batch?;
             let views = decode_views(&batch, input, row)?;
@@ -181,16 +165,9 @@ impl Stage for ProjectStage {
                         );
                     }
                 }
-                let same_step = pending
-                    .first()
-                    .is_some_and(|p| p.episode_id == v.episode_id && p.step == v.step);
+                let same_step = pending.first().is_some_and(|p| p.episode_id == v.episode_id && p.step == v.step);
                 if !same_step {
-                    flush(
-                        &mut pending,
-                        &mut writer,
-                        &mut invalid_total,
-                        &mut raw_points,
-                    )?;
+                    flush(&mut pending, &mut writer, &mut invalid_total, &mut raw_points)?;
                 }
                 last_key = Some(key);
                 pending.push(v);
@@ -198,12 +175,7 @@ impl Stage for ProjectStage {
                 progress.inc(1);
             }
         }
-        flush(
-            &mut pending,
-            &mut writer,
-            &mut invalid_total,
-            &mut raw_points,
-        )?;
+        flush(&mut pending, &mut writer, &mut invalid_total, &mut raw_points)?;
         progress.finish();
         let info = writer.finish()?;
         let stats = [
@@ -218,10 +190,8 @@ impl Stage for ProjectStage {
 
 fn parquet_rows(path: &std::path::Path) -> Result<u64> {
     let file = std::fs::File::open(path)?;
-    let meta = parquet::file::reader::FileReader::metadata(
-        &parquet::file::reader::SerializedFileReader::new(file)?,
-    )
-    .clone();
+    let meta =
+        parquet::file::reader::FileReader::metadata(&parquet::file::reader::SerializedFileReader::new(file)?).clone();
     Ok(meta.file_metadata().num_rows() as u64)
 }
 
@@ -232,12 +202,8 @@ fn points_batch(
     p: &StepPoints,
 ) -> Result<RecordBatch> {
     let n = p.len();
-    let coord = |c: usize| -> ArrayRef {
-        Arc::new(Float32Array::from_iter_values(p.xyz.iter().map(|v| v[c])))
-    };
-    let colour = |c: usize| -> ArrayRef {
-        Arc::new(UInt8Array::from_iter_values(p.rgb.iter().map(|v| v[c])))
-    };
+    let coord = |c: usize| -> ArrayRef { Arc::new(Float32Array::from_iter_values(p.xyz.iter().map(|v| v[c]))) };
+    let colour = |c: usize| -> ArrayRef { Arc::new(UInt8Array::from_iter_values(p.rgb.iter().map(|v| v[c]))) };
     let columns: Vec<ArrayRef> = vec![
         Arc::new(StringArray::from(vec![episode_id; n])),
         Arc::new(UInt32Array::from(vec![step; n])),

@@ -7,8 +7,7 @@ use std::sync::Arc;
 
 use anyhow::{anyhow, bail, Result};
 use arrow::array::{
-    Array, ArrayRef, FixedSizeListArray, Float32Array, ListArray, RecordBatch, StringArray,
-    UInt32Array, UInt8Array,
+    Array, ArrayRef, FixedSizeListArray, Float32Array, ListArray, RecordBatch, StringArray, UInt32Array, UInt8Array,
 };
 
 use super::episodes::{scene_house, scene_index};
@@ -26,6 +25,7 @@ pub struct SimulateStage;
 pub struct EpisodeRow {
     pub episode_id: String,
     pub scene_id: String,
+    pub split: String,
     pub reference_path: Vec<[f64; 3]>,
     pub start_heading: f64,
 }
@@ -37,6 +37,7 @@ pub fn read_episodes(path: &Path) -> Result<Vec<EpisodeRow>> {
     for batch in read_part(path, spec)? {
         let ids = column::<StringArray>(&batch, "episode_id", path)?;
         let scenes = column::<StringArray>(&batch, "scene_id", path)?;
+        let splits = column::<StringArray>(&batch, "split", path)?;
         let paths = column::<ListArray>(&batch, "reference_path", path)?;
         let headings = column::<Float32Array>(&batch, "start_heading", path)?;
         for r in 0..batch.num_rows() {
@@ -45,22 +46,10 @@ pub fn read_episodes(path: &Path) -> Result<Vec<EpisodeRow>> {
             let pts = pts
                 .as_any()
                 .downcast_ref::<FixedSizeListArray>()
-                .ok_or_else(|| {
-                    anyhow!(
-                        "{}: row {row}: reference_path items are not [x, y, z]",
-                        path.display()
-                    )
-                })?;
-            let vals = pts
-                .values()
-                .as_any()
-                .downcast_ref::<Float32Array>()
-                .expect("schema checked");
-            let reference_path: Vec<[f64; 3]> = vals
-                .values()
-                .chunks(3)
-                .map(|c| [c[0] as f64, c[1] as f64, c[2] as f64])
-                .collect();
+                .ok_or_else(|| anyhow!("{}: row {row}: reference_path items are not [x, y, z]", path.display()))?;
+            let vals = pts.values().as_any().downcast_ref::<Float32Array>().expect("schema checked");
+            let reference_path: Vec<[f64; 3]> =
+                vals.values().chunks(3).map(|c| [c[0] as f64, c[1] as f64, c[2] as f64]).collect();
             if reference_path.is_empty() {
                 bail!("{}: row {row}: reference_path is empty", path.display());
             }
@@ -71,6 +60,7 @@ pub fn read_episodes(path: &Path) -> Result<Vec<EpisodeRow>> {
             out.push(EpisodeRow {
                 episode_id: ids.value(r).to_string(),
                 scene_id: scenes.value(r).to_string(),
+                split: splits.value(r).to_string(),
                 reference_path,
                 start_heading: h as f64,
             });
@@ -83,8 +73,8 @@ impl Stage for SimulateStage {
     fn name(&self) -> StageName {
         StageName::Simulate
     }
-    fn input(&self) -> Option<&'static str> {
-        Some("episodes")
+    fn inputs(&self) -> &'static [&'static str] {
+        &["episodes"]
     }
     fn output(&self) -> &'static str {
         "trajectories"
@@ -95,17 +85,13 @@ impl Stage for SimulateStage {
 
     fn run_shard(&self, ctx: &ShardContext) -> Result<ShardOutput> {
         let cfg = ctx.config;
-        let input = ctx.input.as_deref().expect("simulate reads episodes");
+        let input = ctx.input(0);
         let episodes = read_episodes(input)?;
         let rig = cfg.rig();
         let spec = dataset::spec("trajectories")?;
         let mut writer = PartWriter::create(&ctx.output, spec, rig.views as usize)?;
         let total_steps: usize = episodes.iter().map(|e| e.reference_path.len()).sum();
-        let mut progress = Progress::new(
-            format!("simulate {}/{}", ctx.shard, ctx.shards),
-            total_steps as u64,
-            "steps",
-        );
+        let mut progress = Progress::new(format!("simulate {}/{}", ctx.shard, ctx.shards), total_steps as u64, "steps");
         let mut houses: BTreeMap<u32, House> = BTreeMap::new();
         for (row, ep) in episodes.iter().enumerate() {
             let k = scene_index(cfg, &ep.scene_id).ok_or_else(|| {
@@ -121,23 +107,8 @@ impl Stage for SimulateStage {
             let headings = step_headings(ep.start_heading, &ep.reference_path);
             for (step, (&pos, &heading)) in ep.reference_path.iter().zip(&headings).enumerate() {
                 let views = render_panorama(&house.scene, &rig, pos, heading);
-                let cands = candidates(
-                    house,
-                    pos,
-                    heading,
-                    cfg.simulator.candidate_min,
-                    cfg.simulator.candidate_max,
-                );
-                let batch = step_batch(
-                    writer.schema(),
-                    cfg,
-                    ep,
-                    step as u32,
-                    pos,
-                    heading,
-                    &views,
-                    &cands,
-                )?;
+                let cands = candidates(house, pos, heading, cfg.simulator.candidate_min, cfg.simulator.candidate_max);
+                let batch = step_batch(writer.schema(), cfg, ep, step as u32, pos, heading, &views, &cands)?;
                 writer.write(&batch)?;
                 writer.flush()?;
                 progress.inc(1);
@@ -145,11 +116,7 @@ impl Stage for SimulateStage {
         }
         progress.finish();
         let info = writer.finish()?;
-        let stats = [
-            ("episodes".to_string(), episodes.len() as u64),
-            ("steps".to_string(), total_steps as u64),
-        ]
-        .into();
+        let stats = [("episodes".to_string(), episodes.len() as u64), ("steps".to_string(), total_steps as u64)].into();
         Ok(ShardOutput { info, stats })
     }
 }
@@ -171,9 +138,7 @@ fn step_batch(
     let n = views.len();
     let f32s = |v: f32| -> ArrayRef { Arc::new(Float32Array::from(vec![v; n])) };
     let u32s = |v: u32| -> ArrayRef { Arc::new(UInt32Array::from(vec![v; n])) };
-    let c2w: Vec<f32> = (0..n as u32)
-        .flat_map(|v| rig.pose(pos, heading, v).to_row_major())
-        .collect();
+    let c2w: Vec<f32> = (0..n as u32).flat_map(|v| rig.pose(pos, heading, v).to_row_major()).collect();
     let agent: Vec<f32> = (0..n).flat_map(|_| pos.map(|x| x as f32)).collect();
     let rgb: Vec<u8> = views.iter().flat_map(|v| v.rgb.iter().copied()).collect();
     let depth: Vec<f32> = views.iter().flat_map(|v| v.depth.iter().copied()).collect();
@@ -182,15 +147,9 @@ fn step_batch(
     let arrow::datatypes::DataType::Struct(cand_fields) = cand_struct else {
         bail!("internal: candidates are structs")
     };
-    let angle: Vec<f32> = (0..n)
-        .flat_map(|_| cands.iter().map(|c| c.angle as f32))
-        .collect();
-    let dist: Vec<f32> = (0..n)
-        .flat_map(|_| cands.iter().map(|c| c.distance as f32))
-        .collect();
-    let cpos: Vec<f32> = (0..n)
-        .flat_map(|_| cands.iter().flat_map(|c| c.position.map(|x| x as f32)))
-        .collect();
+    let angle: Vec<f32> = (0..n).flat_map(|_| cands.iter().map(|c| c.angle as f32)).collect();
+    let dist: Vec<f32> = (0..n).flat_map(|_| cands.iter().map(|c| c.distance as f32)).collect();
+    let cpos: Vec<f32> = (0..n).flat_map(|_| cands.iter().flat_map(|c| c.position.map(|x| x as f32))).collect();
     let position_type = cand_fields[2].data_type();
     let cand_values = structs(
         cand_struct,
@@ -203,17 +162,13 @@ fn step_batch(
     let columns: Vec<ArrayRef> = vec![
         Arc::new(StringArray::from(vec![ep.episode_id.as_str(); n])),
         Arc::new(StringArray::from(vec![ep.scene_id.as_str(); n])),
+        Arc::new(StringArray::from(vec![ep.split.as_str(); n])),
         u32s(step),
         Arc::new(UInt32Array::from_iter_values(0..n as u32)),
         fixed_size_list(spec_type(spec, "c2w"), Arc::new(Float32Array::from(c2w)))?,
-        fixed_size_list(
-            spec_type(spec, "agent_position"),
-            Arc::new(Float32Array::from(agent)),
-        )?,
+        fixed_size_list(spec_type(spec, "agent_position"), Arc::new(Float32Array::from(agent)))?,
         f32s(heading as f32),
-        Arc::new(Float32Array::from_iter_values(
-            (0..n as u32).map(|v| view_heading(heading, v, rig.views) as f32),
-        )),
+        Arc::new(Float32Array::from_iter_values((0..n as u32).map(|v| view_heading(heading, v, rig.views) as f32))),
         f32s(intr.fx as f32),
         f32s(intr.fy as f32),
         f32s(intr.cx as f32),

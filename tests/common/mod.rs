@@ -15,11 +15,7 @@ pub fn write_pipeline(dir: &Path, name: &str, toml: &str) -> PathBuf {
 
 /// Runs the binary with arguments; returns its output.
 pub fn unitedvln(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_unitedvln"))
-        .args(args)
-        .env("RUST_LOG", "info")
-        .output()
-        .expect("binary runs")
+    Command::new(env!("CARGO_BIN_EXE_unitedvln")).args(args).env("RUST_LOG", "info").output().expect("binary runs")
 }
 
 pub fn ok(out: &Output) -> String {

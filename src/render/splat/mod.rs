@@ -8,12 +8,16 @@
 
 use rayon::prelude::*;
 
+pub mod files;
+
 /// Alpha below which a Gaussian is skipped at a pixel, and opacity below which it is
 /// dropped (gsplat's ALPHA_THRESHOLD).
 pub const ALPHA_THRESHOLD: f32 = 1.0 / 255.0;
 /// Compositing stops before the Gaussian that would bring transmittance to this or below.
 pub const TRANSMITTANCE_MIN: f32 = 1e-4;
 pub const TILE_SIZE: u32 = 16;
+// Per-row done masks of a tile are u32 bit sets.
+const _: () = assert!(TILE_SIZE <= 32);
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct SplatSettings {
@@ -30,13 +34,7 @@ pub struct SplatSettings {
 
 impl Default for SplatSettings {
     fn default() -> Self {
-        SplatSettings {
-            alpha_max: 0.999,
-            eps2d: 0.3,
-            near_plane: 0.01,
-            far_plane: 1e10,
-            background: Vec::new(),
-        }
+        SplatSettings { alpha_max: 0.999, eps2d: 0.3, near_plane: 0.01, far_plane: 1e10, background: Vec::new() }
     }
 }
 
@@ -97,10 +95,7 @@ impl SplatCamera {
     }
 
     pub fn tiles(&self) -> (u32, u32) {
-        (
-            self.width.div_ceil(TILE_SIZE),
-            self.height.div_ceil(TILE_SIZE),
-        )
+        (self.width.div_ceil(TILE_SIZE), self.height.div_ceil(TILE_SIZE))
     }
 }
 
@@ -182,10 +177,7 @@ pub fn project_gaussian(
     let tx = z * lim_x_pos.min((-lim_x_neg).max(x * rz));
     let ty = z * lim_y_pos.min((-lim_y_neg).max(y * rz));
     // J is 2×3: [[fx/z, 0, -fx tx/z²], [0, fy/z, -fy ty/z²]].
-    let j = [
-        [fx * rz, 0.0, -fx * tx * rz2],
-        [0.0, fy * rz, -fy * ty * rz2],
-    ];
+    let j = [[fx * rz, 0.0, -fx * tx * rz2], [0.0, fy * rz, -fy * ty * rz2]];
     let mut jc = [[0.0f32; 3]; 2];
     for a in 0..2 {
         for b in 0..3 {
@@ -208,11 +200,7 @@ pub fn project_gaussian(
         return culled;
     }
     let inv_det = 1.0 / det;
-    let conic = [
-        cov2d[1][1] * inv_det,
-        -cov2d[0][1] * inv_det,
-        cov2d[0][0] * inv_det,
-    ];
+    let conic = [cov2d[1][1] * inv_det, -cov2d[0][1] * inv_det, cov2d[0][0] * inv_det];
 
     // Opacity-aware extent (https://arxiv.org/pdf/2402.00525, B.2).
     if opacity < ALPHA_THRESHOLD {
@@ -231,12 +219,7 @@ pub fn project_gaussian(
     {
         return culled;
     }
-    Projected {
-        mean2d,
-        conic,
-        depth: z,
-        radius: [radius_x as i32, radius_y as i32],
-    }
+    Projected { mean2d, conic, depth: z, radius: [radius_x as i32, radius_y as i32] }
 }
 
 /// Stage 1: every Gaussian into one camera.
@@ -244,16 +227,7 @@ pub fn project(g: &Gaussians, cam: &SplatCamera, settings: &SplatSettings) -> Ve
     (0..g.len())
         .into_par_iter()
         .with_min_len(1024)
-        .map(|i| {
-            project_gaussian(
-                g.means[i],
-                g.quats[i],
-                g.scales[i],
-                g.opacities[i],
-                cam,
-                settings,
-            )
-        })
+        .map(|i| project_gaussian(g.means[i], g.quats[i], g.scales[i], g.opacities[i], cam, settings))
         .collect()
 }
 
@@ -300,14 +274,7 @@ pub fn bin_tiles(projected: &[Projected], cam: &SplatCamera) -> Vec<Intersection
         acc += c as usize;
         offsets.push(acc);
     }
-    let mut pairs = vec![
-        Intersection {
-            tile: 0,
-            depth_bits: 0,
-            gaussian: 0
-        };
-        acc
-    ];
+    let mut pairs = vec![Intersection { tile: 0, depth_bits: 0, gaussian: 0 }; acc];
     // Each Gaussian writes its own disjoint slice.
     let mut slices: Vec<&mut [Intersection]> = Vec::with_capacity(counts.len());
     let mut rest: &mut [Intersection] = &mut pairs;
@@ -316,28 +283,20 @@ pub fn bin_tiles(projected: &[Projected], cam: &SplatCamera) -> Vec<Intersection
         slices.push(head);
         rest = tail;
     }
-    slices
-        .into_par_iter()
-        .with_min_len(1024)
-        .enumerate()
-        .for_each(|(i, out)| {
-            if out.is_empty() {
-                return;
+    slices.into_par_iter().with_min_len(1024).enumerate().for_each(|(i, out)| {
+        if out.is_empty() {
+            return;
+        }
+        let p = &projected[i];
+        let (lo, hi) = tile_bounds(p, cam);
+        let mut k = 0;
+        for ty in lo[1]..hi[1] {
+            for tx in lo[0]..hi[0] {
+                out[k] = Intersection { tile: ty * tw + tx, depth_bits: p.depth.to_bits(), gaussian: i as u32 };
+                k += 1;
             }
-            let p = &projected[i];
-            let (lo, hi) = tile_bounds(p, cam);
-            let mut k = 0;
-            for ty in lo[1]..hi[1] {
-                for tx in lo[0]..hi[0] {
-                    out[k] = Intersection {
-                        tile: ty * tw + tx,
-                        depth_bits: p.depth.to_bits(),
-                        gaussian: i as u32,
-                    };
-                    k += 1;
-                }
-            }
-        });
+        }
+    });
     pairs
 }
 
@@ -375,7 +334,38 @@ pub struct SplatImage {
     pub depth: Vec<f32>,
 }
 
+/// Pixel rectangle [x0, x1) × [y0, y1) (image coordinates) outside which a projected
+/// Gaussian's alpha is below 1/255 for every pixel centre: the bounding box of the ellipse
+/// σ ≤ ln(255·o), widened by a pixel so rounding never cuts a contributing pixel.
+pub fn contribution_rect(p: &Projected, opacity: f32) -> [i64; 4] {
+    let l = ((opacity as f64) / ALPHA_THRESHOLD as f64).ln();
+    if l <= 0.0 {
+        return [0, 0, 0, 0];
+    }
+    let (a, b, c) = (p.conic[0] as f64, p.conic[1] as f64, p.conic[2] as f64);
+    let det = a * c - b * b;
+    if det <= 0.0 {
+        // Not positive definite (rounding): no bound, the caller clips to the tile.
+        return [i64::MIN / 4, i64::MIN / 4, i64::MAX / 4, i64::MAX / 4];
+    }
+    let (hx, hy) = ((2.0 * l * c / det).sqrt(), (2.0 * l * a / det).sqrt());
+    let (mx, my) = (p.mean2d[0] as f64, p.mean2d[1] as f64);
+    [
+        (mx - hx - 0.5).floor() as i64 - 1,
+        (my - hy - 0.5).floor() as i64 - 1,
+        (mx + hx - 0.5).ceil() as i64 + 2,
+        (my + hy - 0.5).ceil() as i64 + 2,
+    ]
+}
+
 /// Stage 5: front-to-back compositing of every tile.
+///
+/// Each pixel composites the Gaussians of its tile in depth order with gsplat's rules
+/// (skip σ < 0 and α < 1/255, stop before T·(1 − α) ≤ 1e-4). The CPU loop runs Gaussian
+/// by Gaussian over the pixels of the tile that its [`contribution_rect`] covers — the
+/// pixels it skips are exactly those where gsplat would skip it for α < 1/255 — so every
+/// pixel sees the same sequence of operations as gsplat's pixel-per-thread kernel (which
+/// the WGSL shader mirrors), at the cost of the splat's area instead of the tile's.
 pub fn rasterize(
     g: &Gaussians,
     projected: &[Projected],
@@ -393,54 +383,79 @@ pub fn rasterize(
         .enumerate()
         .map(|(t, &(start, end))| {
             let (tx, ty) = (t % tw as usize, t / tw as usize);
+            let (x0, y0) = (tx * ts, ty * ts);
+            let (x1, y1) = ((x0 + ts).min(w), (y0 + ts).min(h));
             let mut colour = vec![0f32; ts * ts * ch];
-            let mut alpha = vec![0f32; ts * ts];
+            let mut trans = vec![1f32; ts * ts];
             let mut depth = vec![0f32; ts * ts];
-            let list = &pairs[start as usize..end as usize];
-            for ly in 0..ts {
-                for lx in 0..ts {
-                    let (i, j) = (ty * ts + ly, tx * ts + lx);
-                    if i >= h || j >= w {
+            // Bit lx of done_rows[ly]: that pixel has stopped compositing. A Gaussian then
+            // visits only the pixels of its span that are still open.
+            let mut done_rows = [0u32; TILE_SIZE as usize];
+            let full_row = (1u32 << (x1 - x0)) - 1;
+            let mut open_rows = y1 - y0;
+            for isect in &pairs[start as usize..end as usize] {
+                if open_rows == 0 {
+                    break;
+                }
+                let gi = isect.gaussian as usize;
+                let p = &projected[gi];
+                let opac = g.opacities[gi];
+                let r = contribution_rect(p, opac);
+                let (rx0, ry0) = (r[0].max(x0 as i64) as usize, r[1].max(y0 as i64) as usize);
+                let (rx1, ry1) =
+                    (r[2].min(x1 as i64).max(rx0 as i64) as usize, r[3].min(y1 as i64).max(ry0 as i64) as usize);
+                if rx0 >= rx1 {
+                    continue;
+                }
+                let span = ((1u32 << (rx1 - rx0)) - 1) << (rx0 - x0);
+                let f = &g.features[gi * ch..(gi + 1) * ch];
+                let c = p.conic;
+                for i in ry0..ry1 {
+                    let ly = i - y0;
+                    let mut todo = span & !done_rows[ly];
+                    if todo == 0 {
                         continue;
                     }
-                    let (px, py) = (j as f32 + 0.5, i as f32 + 0.5);
-                    let l = ly * ts + lx;
-                    let out = &mut colour[l * ch..(l + 1) * ch];
-                    let mut t_acc = 1.0f32;
-                    let mut d_acc = 0.0f32;
-                    for isect in list {
-                        let gi = isect.gaussian as usize;
-                        let p = &projected[gi];
-                        let (dx, dy) = (p.mean2d[0] - px, p.mean2d[1] - py);
-                        let c = p.conic;
+                    let dy = p.mean2d[1] - (i as f32 + 0.5);
+                    while todo != 0 {
+                        let lx = todo.trailing_zeros() as usize;
+                        todo &= todo - 1;
+                        let j = x0 + lx;
+                        let l = ly * ts + lx;
+                        let dx = p.mean2d[0] - (j as f32 + 0.5);
                         let sigma = 0.5 * (c[0] * dx * dx + c[2] * dy * dy) + c[1] * dx * dy;
-                        let a = settings.alpha_max.min(g.opacities[gi] * (-sigma).exp());
+                        let a = settings.alpha_max.min(opac * (-sigma).exp());
                         if sigma < 0.0 || a < ALPHA_THRESHOLD {
                             continue;
                         }
-                        let next_t = t_acc * (1.0 - a);
+                        let next_t = trans[l] * (1.0 - a);
                         if next_t <= TRANSMITTANCE_MIN {
-                            break;
+                            done_rows[ly] |= 1 << lx;
+                            if done_rows[ly] == full_row {
+                                open_rows -= 1;
+                            }
+                            continue;
                         }
                         // The weight once, reused for every channel.
-                        let vis = a * t_acc;
-                        let f = &g.features[gi * ch..(gi + 1) * ch];
+                        let vis = a * trans[l];
+                        let out = &mut colour[l * ch..(l + 1) * ch];
                         for k in 0..ch {
                             out[k] += f[k] * vis;
                         }
-                        d_acc += p.depth * vis;
-                        t_acc = next_t;
+                        depth[l] += p.depth * vis;
+                        trans[l] = next_t;
                     }
-                    for (k, o) in out.iter_mut().enumerate() {
-                        *o += t_acc * bg(k);
-                    }
-                    alpha[l] = 1.0 - t_acc;
-                    depth[l] = if t_acc < 1.0 {
-                        d_acc / (1.0 - t_acc)
-                    } else {
-                        0.0
-                    };
                 }
+            }
+            // Background, alpha and normalised depth.
+            let mut alpha = vec![0f32; ts * ts];
+            for l in 0..ts * ts {
+                let t_acc = trans[l];
+                for k in 0..ch {
+                    colour[l * ch + k] += t_acc * bg(k);
+                }
+                alpha[l] = 1.0 - t_acc;
+                depth[l] = if t_acc < 1.0 { depth[l] / (1.0 - t_acc) } else { 0.0 };
             }
             (colour, alpha, depth)
         })
@@ -486,12 +501,6 @@ pub fn render_view(g: &Gaussians, cam: &SplatCamera, settings: &SplatSettings) -
 }
 
 /// Renders several views (a panorama) of the same Gaussians.
-pub fn render_views(
-    g: &Gaussians,
-    cams: &[SplatCamera],
-    settings: &SplatSettings,
-) -> Vec<SplatImage> {
-    cams.par_iter()
-        .map(|c| render_view(g, c, settings))
-        .collect()
+pub fn render_views(g: &Gaussians, cams: &[SplatCamera], settings: &SplatSettings) -> Vec<SplatImage> {
+    cams.par_iter().map(|c| render_view(g, c, settings)).collect()
 }

@@ -1,0 +1,167 @@
+//! `gaussians` stage (`primitives` → `gaussians`): one image Gaussian per primitive, its
+//! rotation, scale and opacity from the configured initialiser.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use anyhow::{bail, Result};
+use arrow::array::{ArrayRef, FixedSizeListArray, Float32Array, RecordBatch, StringArray, UInt32Array, UInt8Array};
+
+use crate::dataset::arrays::{fixed_size_list, spec_type};
+use crate::dataset::{self, column, open_part, PartWriter};
+use crate::gaussians::GaussianInitialiser;
+use crate::pipeline::{PipelineConfig, ShardContext, ShardOutput, Stage, StageName};
+use crate::progress::Progress;
+use crate::render::splat::Gaussians;
+
+pub struct GaussiansStage;
+
+/// Calls `f(episode_id, step, rows)` for each (episode, step) group of a part whose rows
+/// are sorted by them; the batches of one group are concatenated.
+pub fn for_each_step(
+    path: &Path,
+    dataset_name: &str,
+    mut f: impl FnMut(&str, u32, &RecordBatch) -> Result<()>,
+) -> Result<()> {
+    let spec = dataset::spec(dataset_name)?;
+    let reader = open_part(path, spec, 1 << 16)?;
+    let mut group: Vec<RecordBatch> = Vec::new();
+    let mut key: Option<(String, u32)> = None;
+    let mut flush = |key: &Option<(String, u32)>, group: &mut Vec<RecordBatch>| -> Result<()> {
+        if let Some((id, step)) = key {
+            if !group.is_empty() {
+                let schema = group[0].schema();
+                let all = arrow::compute::concat_batches(&schema, group.iter())?;
+                f(id, *step, &all)?;
+            }
+        }
+        group.clear();
+        Ok(())
+    };
+    let mut row = 0usize;
+    for batch in reader {
+        let batch = batch?;
+        let ids = column::<StringArray>(&batch, "episode_id", path)?.clone();
+        let steps = column::<UInt32Array>(&batch, "step", path)?.clone();
+        let mut start = 0;
+        for i in 0..batch.num_rows() {
+            let same = key.as_ref().is_some_and(|(id, s)| id == ids.value(i) && *s == steps.value(i));
+            if !same {
+                if i > start {
+                    group.push(batch.slice(start, i - start));
+                }
+                if let Some((id, s)) = &key {
+                    if (ids.value(i), steps.value(i)) < (id.as_str(), *s) {
+                        bail!("{}: row {}: rows are not sorted by (episode_id, step)", path.display(), row + i);
+                    }
+                }
+                flush(&key, &mut group)?;
+                key = Some((ids.value(i).to_string(), steps.value(i)));
+                start = i;
+            }
+        }
+        if batch.num_rows() > start {
+            group.push(batch.slice(start, batch.num_rows() - start));
+        }
+        row += batch.num_rows();
+    }
+    flush(&key, &mut group)
+}
+
+impl Stage for GaussiansStage {
+    fn name(&self) -> StageName {
+        StageName::Gaussians
+    }
+    fn inputs(&self) -> &'static [&'static str] {
+        &["primitives"]
+    }
+    fn output(&self) -> &'static str {
+        "gaussians"
+    }
+    fn config(&self, cfg: &PipelineConfig) -> serde_json::Value {
+        serde_json::json!({ "gaussians": cfg.gaussians, "initialiser": cfg.gaussians.describe() })
+    }
+
+    fn run_shard(&self, ctx: &ShardContext) -> Result<ShardOutput> {
+        let init = &ctx.config.gaussians;
+        let input = ctx.input(0);
+        let spec = dataset::spec("gaussians")?;
+        let mut writer = PartWriter::create(&ctx.output, spec, 1 << 20)?;
+        let mut progress = Progress::new(format!("gaussians {}/{}", ctx.shard, ctx.shards), 0, "steps");
+        let mut steps = 0u64;
+        for_each_step(input, "primitives", |id, step, batch| {
+            let (x, y, z) = (
+                column::<Float32Array>(batch, "x", input)?,
+                column::<Float32Array>(batch, "y", input)?,
+                column::<Float32Array>(batch, "z", input)?,
+            );
+            let (r, g, b) = (
+                column::<UInt8Array>(batch, "r", input)?,
+                column::<UInt8Array>(batch, "g", input)?,
+                column::<UInt8Array>(batch, "b", input)?,
+            );
+            let n = batch.num_rows();
+            let points: Vec<[f32; 3]> = (0..n).map(|i| [x.value(i), y.value(i), z.value(i)]).collect();
+            let colours: Vec<[u8; 3]> = (0..n).map(|i| [r.value(i), g.value(i), b.value(i)]).collect();
+            let p = init.initialise(&points, &colours);
+            let flat3 = |v: &dyn Fn(usize) -> [f32; 3]| -> Vec<f32> { (0..n).flat_map(v).collect() };
+            let columns: Vec<ArrayRef> = vec![
+                Arc::new(StringArray::from(vec![id; n])),
+                Arc::new(UInt32Array::from(vec![step; n])),
+                fixed_size_list(spec_type(spec, "mean"), Arc::new(Float32Array::from(flat3(&|i| points[i]))))?,
+                fixed_size_list(
+                    spec_type(spec, "quat"),
+                    Arc::new(Float32Array::from(p.quats.iter().flatten().copied().collect::<Vec<_>>())),
+                )?,
+                fixed_size_list(
+                    spec_type(spec, "scale"),
+                    Arc::new(Float32Array::from(p.scales.iter().flatten().copied().collect::<Vec<_>>())),
+                )?,
+                Arc::new(Float32Array::from(p.opacities)),
+                fixed_size_list(
+                    spec_type(spec, "colour"),
+                    Arc::new(Float32Array::from(flat3(&|i| colours[i].map(|c| c as f32 / 255.0)))),
+                )?,
+            ];
+            writer.write(&RecordBatch::try_new(writer.schema(), columns)?)?;
+            steps += 1;
+            progress.inc(1);
+            Ok(())
+        })?;
+        progress.finish();
+        let info = writer.finish()?;
+        Ok(ShardOutput { info, stats: [("steps".to_string(), steps)].into() })
+    }
+}
+
+/// Decodes `gaussians` rows into the renderer's layout (colour as 3 channels).
+pub fn decode_gaussians(batch: &RecordBatch, file: &Path) -> Result<Gaussians> {
+    let mean = column::<FixedSizeListArray>(batch, "mean", file)?;
+    let quat = column::<FixedSizeListArray>(batch, "quat", file)?;
+    let scale = column::<FixedSizeListArray>(batch, "scale", file)?;
+    let opacity = column::<Float32Array>(batch, "opacity", file)?;
+    let colour = column::<FixedSizeListArray>(batch, "colour", file)?;
+    let values = |a: &FixedSizeListArray| -> Vec<f32> {
+        a.values().as_any().downcast_ref::<Float32Array>().expect("schema checked").values().to_vec()
+    };
+    let (m, q, s, c) = (values(mean), values(quat), values(scale), values(colour));
+    let n = batch.num_rows();
+    let g = Gaussians {
+        means: (0..n).map(|i| [m[3 * i], m[3 * i + 1], m[3 * i + 2]]).collect(),
+        quats: (0..n).map(|i| [q[4 * i], q[4 * i + 1], q[4 * i + 2], q[4 * i + 3]]).collect(),
+        scales: (0..n).map(|i| [s[3 * i], s[3 * i + 1], s[3 * i + 2]]).collect(),
+        opacities: opacity.values().to_vec(),
+        features: c,
+        channels: 3,
+    };
+    for i in 0..n {
+        let bad = g.means[i].iter().chain(&g.scales[i]).chain(&g.quats[i]).any(|v| !v.is_finite())
+            || g.scales[i].iter().any(|&v| v <= 0.0)
+            || !(g.opacities[i] > 0.0 && g.opacities[i] <= 1.0)
+            || g.quats[i].iter().all(|&v| v == 0.0);
+        if bad {
+            bail!("{}: row {i} of its batch: a Gaussian needs a finite mean, positive scales, a non-zero quaternion and opacity in (0, 1]", file.display());
+        }
+    }
+    Ok(g)
+}

@@ -1,0 +1,154 @@
+//! `quality` stage (`renders` → `quality`): PSNR, SSIM, L1, depth error and coverage of
+//! every rendered view against its ground truth.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use anyhow::{bail, Result};
+use arrow::array::{Array, ArrayRef, Float32Array, ListArray, RecordBatch, UInt32Array, UInt8Array};
+use rayon::prelude::*;
+
+use crate::dataset::{self, column, open_part, PartWriter};
+use crate::metrics;
+use crate::pipeline::{PipelineConfig, ShardContext, ShardOutput, Stage, StageName};
+use crate::progress::Progress;
+
+pub struct QualityStage;
+
+/// Metrics of one rendered view.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ViewQuality {
+    pub psnr: f64,
+    pub ssim: f64,
+    pub l1: f64,
+    pub depth_mae: Option<f64>,
+    pub coverage: f64,
+}
+
+/// Scores a render (float colour, alpha, depth) against u8 ground truth and its depth.
+pub fn score(
+    rgb: &[f32],
+    alpha: &[f32],
+    depth: &[f32],
+    gt_rgb: &[u8],
+    gt_depth: &[f32],
+    width: usize,
+    height: usize,
+) -> ViewQuality {
+    let gt: Vec<f32> = gt_rgb.iter().map(|&v| v as f32 / 255.0).collect();
+    let (mut err, mut n) = (0.0f64, 0usize);
+    for p in 0..alpha.len() {
+        if alpha[p] > 0.5 && gt_depth[p] > 0.0 && gt_depth[p].is_finite() {
+            err += (depth[p] - gt_depth[p]).abs() as f64;
+            n += 1;
+        }
+    }
+    ViewQuality {
+        psnr: metrics::psnr(rgb, &gt),
+        ssim: metrics::ssim(rgb, &gt, width, height, 3),
+        l1: metrics::l1(rgb, &gt),
+        depth_mae: (n > 0).then(|| err / n as f64),
+        coverage: metrics::coverage(alpha),
+    }
+}
+
+/// Row `r` of a List<Float32> column, checked against its expected length.
+fn f32_row(l: &ListArray, r: usize, name: &str, file: &Path, row: usize, want: usize) -> Result<Vec<f32>> {
+    let v = l.value(r);
+    let a = v.as_any().downcast_ref::<Float32Array>().expect("schema checked");
+    if a.len() != want {
+        bail!("{}: row {row}: column '{name}' has {} values, width x height says {want}", file.display(), a.len());
+    }
+    Ok(a.values().to_vec())
+}
+
+/// Row `r` of a List<UInt8> column, checked against its expected length.
+fn u8_row(l: &ListArray, r: usize, name: &str, file: &Path, row: usize, want: usize) -> Result<Vec<u8>> {
+    let v = l.value(r);
+    let a = v.as_any().downcast_ref::<UInt8Array>().expect("schema checked");
+    if a.len() != want {
+        bail!("{}: row {row}: column '{name}' has {} values, width x height says {want}", file.display(), a.len());
+    }
+    Ok(a.values().to_vec())
+}
+
+impl Stage for QualityStage {
+    fn name(&self) -> StageName {
+        StageName::Quality
+    }
+    fn inputs(&self) -> &'static [&'static str] {
+        &["renders"]
+    }
+    fn output(&self) -> &'static str {
+        "quality"
+    }
+    fn config(&self, _cfg: &PipelineConfig) -> serde_json::Value {
+        serde_json::json!({ "ssim": "gaussian 11, sigma 1.5, zero padding", "psnr_peak": 1.0 })
+    }
+
+    fn run_shard(&self, ctx: &ShardContext) -> Result<ShardOutput> {
+        let input = ctx.input(0);
+        let spec = dataset::spec("quality")?;
+        let mut writer = PartWriter::create(&ctx.output, spec, 1 << 16)?;
+        let reader = open_part(input, dataset::spec("renders")?, 64)?;
+        let mut progress = Progress::new(format!("quality {}/{}", ctx.shard, ctx.shards), 0, "views");
+        let mut row = 0usize;
+        for batch in reader {
+            let batch = batch?;
+            let (w, h) =
+                (column::<UInt32Array>(&batch, "width", input)?, column::<UInt32Array>(&batch, "height", input)?);
+            let (rgb, alpha, depth) = (
+                column::<ListArray>(&batch, "rgb", input)?,
+                column::<ListArray>(&batch, "alpha", input)?,
+                column::<ListArray>(&batch, "depth", input)?,
+            );
+            let (gt_rgb, gt_depth) =
+                (column::<ListArray>(&batch, "gt_rgb", input)?, column::<ListArray>(&batch, "gt_depth", input)?);
+            let scores: Vec<Result<ViewQuality>> = (0..batch.num_rows())
+                .into_par_iter()
+                .map(|r| {
+                    let (ww, hh) = (w.value(r) as usize, h.value(r) as usize);
+                    let at = row + r;
+                    let c = f32_row(rgb, r, "rgb", input, at, ww * hh * 3)?;
+                    let a = f32_row(alpha, r, "alpha", input, at, ww * hh)?;
+                    let d = f32_row(depth, r, "depth", input, at, ww * hh)?;
+                    let g = u8_row(gt_rgb, r, "gt_rgb", input, at, ww * hh * 3)?;
+                    let gd = f32_row(gt_depth, r, "gt_depth", input, at, ww * hh)?;
+                    Ok(score(&c, &a, &d, &g, &gd, ww, hh))
+                })
+                .collect();
+            let scores: Vec<ViewQuality> = scores.into_iter().collect::<Result<_>>()?;
+            let keep = |name: &str| -> Result<ArrayRef> {
+                Ok(batch
+                    .column_by_name(name)
+                    .ok_or_else(|| anyhow::anyhow!("{}: missing column '{name}'", input.display()))?
+                    .clone())
+            };
+            let f = |v: Vec<f32>| -> ArrayRef { Arc::new(Float32Array::from(v)) };
+            let columns: Vec<ArrayRef> = vec![
+                keep("episode_id")?,
+                keep("scene_id")?,
+                keep("split")?,
+                keep("step")?,
+                keep("target")?,
+                keep("kind")?,
+                keep("candidate")?,
+                keep("view")?,
+                f(scores.iter().map(|s| s.psnr as f32).collect()),
+                f(scores.iter().map(|s| s.ssim as f32).collect()),
+                f(scores.iter().map(|s| s.l1 as f32).collect()),
+                Arc::new(Float32Array::from(scores.iter().map(|s| s.depth_mae.map(|v| v as f32)).collect::<Vec<_>>())),
+                f(scores.iter().map(|s| s.coverage as f32).collect()),
+                keep("n_gaussians")?,
+                keep("render_ms")?,
+                keep("nearest_visited")?,
+            ];
+            writer.write(&RecordBatch::try_new(writer.schema(), columns)?)?;
+            row += batch.num_rows();
+            progress.inc(batch.num_rows() as u64);
+        }
+        progress.finish();
+        let info = writer.finish()?;
+        Ok(ShardOutput { info, stats: [("views".to_string(), row as u64)].into() })
+    }
+}

@@ -1,0 +1,288 @@
+//! `render` stage (`gaussians`, with the candidates and cameras of `trajectories` →
+//! `renders`): at every step, splats the step's Gaussians at each candidate waypoint (and
+//! optional random targets, supp. B.2) and renders the simulator's ground truth there.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{anyhow, Result};
+use arrow::array::{ArrayRef, Float32Array, RecordBatch, StringArray, UInt32Array, UInt8Array};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use super::episodes::{scene_house, scene_index};
+use super::gaussians::{decode_gaussians, for_each_step};
+use crate::dataset::arrays::{fixed_size_list, list, spec_type};
+use crate::dataset::trajectories::{read_step_context, StepContext};
+use crate::dataset::{self, PartWriter};
+use crate::geometry::{Intrinsics, Pose};
+use crate::pipeline::{PipelineConfig, ShardContext, ShardOutput, Stage, StageName};
+use crate::progress::Progress;
+use crate::render::splat::{render_views, SplatCamera, SplatImage, SplatSettings};
+use crate::sim::{render_view, House};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TargetViews {
+    /// The whole panorama at the target, with the agent's heading.
+    Panorama,
+    /// One view at the target, looking along the direction from the agent to it.
+    Facing,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RenderConfig {
+    pub views: TargetViews,
+    /// Extra targets per step: random candidates away from visited positions, at a random
+    /// heading (the pre-training protocol of supp. B.2). At most 3.
+    pub random_targets: u32,
+    pub seed: u64,
+    /// gsplat's alpha clamp (0.999; 0.99 reproduces the Inria code).
+    pub alpha_max: f32,
+    /// Record wall time per view in `render_ms` (makes outputs differ between runs).
+    pub timing: bool,
+}
+
+impl Default for RenderConfig {
+    fn default() -> Self {
+        RenderConfig { views: TargetViews::Panorama, random_targets: 0, seed: 0, alpha_max: 0.999, timing: false }
+    }
+}
+
+pub struct RenderStage;
+
+/// One viewpoint to render.
+#[derive(Debug, Clone)]
+pub struct Target {
+    pub kind: &'static str,
+    pub candidate: u32,
+    /// (view index, pose) of each view.
+    pub views: Vec<(u32, Pose)>,
+    pub nearest_visited: f64,
+}
+
+fn floor_distance(a: [f64; 3], b: [f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+/// The targets of one step.
+pub fn targets(cfg: &PipelineConfig, ctx: &StepContext, visited: &[[f64; 3]]) -> Vec<Target> {
+    let rig = cfg.rig();
+    let r = &cfg.render;
+    let nearest = |p: [f64; 3]| visited.iter().map(|&v| floor_distance(p, v)).fold(f64::INFINITY, f64::min);
+    let mut out = Vec::new();
+    for (k, c) in ctx.candidates.iter().enumerate() {
+        let views = match r.views {
+            TargetViews::Panorama => (0..rig.views).map(|v| (v, rig.pose(c.position, ctx.agent_heading, v))).collect(),
+            TargetViews::Facing => vec![(0, rig.pose(c.position, ctx.agent_heading - c.angle, 0))],
+        };
+        out.push(Target { kind: "candidate", candidate: k as u32, views, nearest_visited: nearest(c.position) });
+    }
+    if r.random_targets > 0 {
+        // Seeded by the step's identity so shards and reruns agree.
+        let h = Sha256::digest(format!("{}/{}/{}", r.seed, ctx.episode_id, ctx.step).as_bytes());
+        let mut rng = ChaCha8Rng::seed_from_u64(u64::from_be_bytes(h[..8].try_into().expect("8 bytes")));
+        let unvisited: Vec<usize> =
+            (0..ctx.candidates.len()).filter(|&k| nearest(ctx.candidates[k].position) > 0.5).collect();
+        for _ in 0..r.random_targets.min(3) {
+            if unvisited.is_empty() {
+                break;
+            }
+            let k = unvisited[rng.random_range(0..unvisited.len())];
+            let c = &ctx.candidates[k];
+            let heading = rng.random_range(0.0..std::f64::consts::TAU);
+            let views = match r.views {
+                TargetViews::Panorama => (0..rig.views).map(|v| (v, rig.pose(c.position, heading, v))).collect(),
+                TargetViews::Facing => vec![(0, rig.pose(c.position, heading, 0))],
+            };
+            out.push(Target { kind: "random", candidate: k as u32, views, nearest_visited: nearest(c.position) });
+        }
+    }
+    out
+}
+
+impl Stage for RenderStage {
+    fn name(&self) -> StageName {
+        StageName::Render
+    }
+    fn inputs(&self) -> &'static [&'static str] {
+        &["gaussians", "trajectories"]
+    }
+    fn output(&self) -> &'static str {
+        "renders"
+    }
+    fn config(&self, cfg: &PipelineConfig) -> serde_json::Value {
+        // Ground truth comes from the simulator: its scenes and camera are inputs too.
+        serde_json::json!({ "render": cfg.render, "camera": cfg.camera, "simulator": cfg.simulator })
+    }
+
+    fn run_shard(&self, ctx: &ShardContext) -> Result<ShardOutput> {
+        let cfg = ctx.config;
+        let (g_path, traj_path) = (ctx.input(0), ctx.input(1));
+        let contexts: BTreeMap<(String, u32), StepContext> =
+            read_step_context(traj_path)?.into_iter().map(|s| ((s.episode_id.clone(), s.step), s)).collect();
+        let settings = SplatSettings { alpha_max: cfg.render.alpha_max, ..SplatSettings::default() };
+        let spec = dataset::spec("renders")?;
+        let mut writer = PartWriter::create(&ctx.output, spec, 64)?;
+        let mut houses: BTreeMap<u32, House> = BTreeMap::new();
+        let mut progress =
+            Progress::new(format!("render {}/{}", ctx.shard, ctx.shards), contexts.len() as u64, "steps");
+        let mut views_done = 0u64;
+        for_each_step(g_path, "gaussians", |id, step, batch| {
+            let g = decode_gaussians(batch, g_path)?;
+            let sc = contexts.get(&(id.to_string(), step)).ok_or_else(|| {
+                anyhow!(
+                    "{}: episode {id} step {step} has Gaussians but no step in {}",
+                    g_path.display(),
+                    traj_path.display()
+                )
+            })?;
+            let k = scene_index(cfg, &sc.scene_id).ok_or_else(|| {
+                anyhow!(
+                    "{}: scene '{}' is not a simulator scene of this pipeline: ground truth needs the simulator",
+                    traj_path.display(),
+                    sc.scene_id
+                )
+            })?;
+            let house = houses.entry(k).or_insert_with(|| scene_house(cfg, k));
+            let visited: Vec<[f64; 3]> =
+                contexts.range((id.to_string(), 0)..=(id.to_string(), step)).map(|(_, s)| s.agent_position).collect();
+            let intr = sc.views[0].2;
+            let mut rows = RowBuilder::default();
+            for (t, target) in targets(cfg, sc, &visited).iter().enumerate() {
+                let cams: Vec<SplatCamera> =
+                    target.views.iter().map(|(_, p)| SplatCamera::from_pose(p, &intr)).collect();
+                let started = Instant::now();
+                let images = render_views(&g, &cams, &settings);
+                let ms = started.elapsed().as_secs_f64() * 1e3 / cams.len() as f64;
+                for ((view, pose), img) in target.views.iter().zip(&images) {
+                    let gt = render_view(&house.scene, pose, &intr, cfg.camera.max_depth);
+                    rows.push(
+                        sc,
+                        t as u32,
+                        target,
+                        *view,
+                        pose,
+                        &intr,
+                        img,
+                        gt,
+                        g.len() as u32,
+                        cfg.render.timing.then_some(ms as f32),
+                    );
+                    views_done += 1;
+                }
+            }
+            if !rows.is_empty() {
+                writer.write(&rows.finish(writer.schema())?)?;
+            }
+            progress.inc(1);
+            Ok(())
+        })?;
+        progress.finish();
+        let info = writer.finish()?;
+        Ok(ShardOutput { info, stats: [("views".to_string(), views_done)].into() })
+    }
+}
+
+/// Column buffers of the renders being written.
+#[derive(Default)]
+struct RowBuilder {
+    ids: Vec<String>,
+    scenes: Vec<String>,
+    splits: Vec<String>,
+    steps: Vec<u32>,
+    targets: Vec<u32>,
+    kinds: Vec<&'static str>,
+    candidates: Vec<u32>,
+    views: Vec<u32>,
+    c2w: Vec<f32>,
+    intr: Vec<Intrinsics>,
+    rgb: Vec<f32>,
+    alpha: Vec<f32>,
+    depth: Vec<f32>,
+    gt_rgb: Vec<u8>,
+    gt_depth: Vec<f32>,
+    pixels: Vec<usize>,
+    n_gaussians: Vec<u32>,
+    render_ms: Vec<Option<f32>>,
+    nearest: Vec<f32>,
+}
+
+impl RowBuilder {
+    fn is_empty(&self) -> bool {
+        self.ids.is_empty()
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn push(
+        &mut self,
+        sc: &StepContext,
+        target: u32,
+        t: &Target,
+        view: u32,
+        pose: &Pose,
+        intr: &Intrinsics,
+        img: &SplatImage,
+        gt: crate::sim::View,
+        n: u32,
+        ms: Option<f32>,
+    ) {
+        self.ids.push(sc.episode_id.clone());
+        self.scenes.push(sc.scene_id.clone());
+        self.splits.push(sc.split.clone());
+        self.steps.push(sc.step);
+        self.targets.push(target);
+        self.kinds.push(t.kind);
+        self.candidates.push(t.candidate);
+        self.views.push(view);
+        self.c2w.extend(pose.to_row_major());
+        self.intr.push(*intr);
+        self.rgb.extend(&img.colour);
+        self.alpha.extend(&img.alpha);
+        self.depth.extend(&img.depth);
+        self.gt_rgb.extend(gt.rgb);
+        self.gt_depth.extend(gt.depth);
+        self.pixels.push((intr.width * intr.height) as usize);
+        self.n_gaussians.push(n);
+        self.render_ms.push(ms);
+        self.nearest.push(t.nearest_visited as f32);
+    }
+
+    fn finish(self, schema: arrow::datatypes::SchemaRef) -> Result<RecordBatch> {
+        let spec = dataset::spec("renders")?;
+        let f = |v: Vec<f32>| -> ArrayRef { Arc::new(Float32Array::from(v)) };
+        let u = |v: Vec<u32>| -> ArrayRef { Arc::new(UInt32Array::from(v)) };
+        let s = |v: &[String]| -> ArrayRef { Arc::new(StringArray::from_iter_values(v.iter())) };
+        let px3: Vec<usize> = self.pixels.iter().map(|p| 3 * p).collect();
+        let columns: Vec<ArrayRef> = vec![
+            s(&self.ids),
+            s(&self.scenes),
+            s(&self.splits),
+            u(self.steps),
+            u(self.targets),
+            Arc::new(StringArray::from(self.kinds)),
+            u(self.candidates),
+            u(self.views),
+            fixed_size_list(spec_type(spec, "c2w"), f(self.c2w))?,
+            f(self.intr.iter().map(|i| i.fx as f32).collect()),
+            f(self.intr.iter().map(|i| i.fy as f32).collect()),
+            f(self.intr.iter().map(|i| i.cx as f32).collect()),
+            f(self.intr.iter().map(|i| i.cy as f32).collect()),
+            u(self.intr.iter().map(|i| i.width).collect()),
+            u(self.intr.iter().map(|i| i.height).collect()),
+            list(spec_type(spec, "rgb"), &px3, f(self.rgb))?,
+            list(spec_type(spec, "alpha"), &self.pixels, f(self.alpha))?,
+            list(spec_type(spec, "depth"), &self.pixels, f(self.depth))?,
+            list(spec_type(spec, "gt_rgb"), &px3, Arc::new(UInt8Array::from(self.gt_rgb)))?,
+            list(spec_type(spec, "gt_depth"), &self.pixels, f(self.gt_depth))?,
+            u(self.n_gaussians),
+            Arc::new(Float32Array::from(self.render_ms)),
+            f(self.nearest),
+        ];
+        Ok(RecordBatch::try_new(schema, columns)?)
+    }
+}
