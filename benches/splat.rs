@@ -51,6 +51,7 @@ fn naive_view(g: &Gaussians, cam: &SplatCamera, settings: &SplatSettings) -> Spl
     let mut colour = vec![0f32; (w * h) as usize * ch];
     let mut t_acc = vec![1f32; (w * h) as usize];
     let mut done = vec![false; (w * h) as usize];
+    let mut count = vec![0f32; (w * h) as usize];
     for i in order {
         let p = &proj[i];
         let (x0, x1) = (
@@ -84,11 +85,13 @@ fn naive_view(g: &Gaussians, cam: &SplatCamera, settings: &SplatSettings) -> Spl
                     colour[k * ch + q] += g.features[i * ch + q] * vis;
                 }
                 t_acc[k] = next;
+                count[k] += 1.0;
             }
         }
     }
     let alpha = t_acc.iter().map(|t| 1.0 - t).collect();
-    SplatImage { width: cam.width, height: cam.height, channels: ch, colour, alpha, depth: vec![0.0; (w * h) as usize] }
+    // `depth` carries the number of Gaussians composited per pixel (a work count).
+    SplatImage { width: cam.width, height: cam.height, channels: ch, colour, alpha, depth: count }
 }
 
 fn subsample(g: &Gaussians, n: usize, channels: usize) -> Gaussians {
@@ -116,7 +119,9 @@ fn main() {
     let cfg = PipelineConfig::parse(&text, "pipelines/default.toml").unwrap();
     let rig = cfg.rig();
     let house = scene_house(&cfg, 0);
-    let ep = plan_scene(&cfg, 0, &house).unwrap().remove(0).episode;
+    // The longest episode of the first house, so the last step has enough Gaussians for 500k.
+    let ep =
+        plan_scene(&cfg, 0, &house).unwrap().into_iter().max_by_key(|e| e.episode.waypoints.len()).unwrap().episode;
     println!("threads: {}; episode {} steps", rayon::current_num_threads(), ep.waypoints.len());
 
     // B_t of the episode, step by step.
@@ -193,6 +198,27 @@ fn main() {
             tr += t.elapsed().as_secs_f64();
             pairs += isects.len();
         }
+        // How much work a panorama is: pixel evaluations inside contribution rectangles.
+        let mut evals = 0u64;
+        for cam in &cams {
+            let proj = splat::project(&g, cam, &settings);
+            for (i, p) in proj.iter().enumerate() {
+                if p.radius[0] > 0 {
+                    let r = splat::contribution_rect(p, g.opacities[i]);
+                    let w = (r[2].min(cam.width as i64) - r[0].max(0)).max(0) as u64;
+                    let h = (r[3].min(cam.height as i64) - r[1].max(0)).max(0) as u64;
+                    evals += w * h;
+                }
+            }
+        }
+        // Composites actually done (the naive splatter's count equals the tiled one's).
+        let mut composites = 0u64;
+        for cam in &cams {
+            let img = naive_view(&g, cam, &settings);
+            composites += img.depth.iter().map(|&d| d as u64).sum::<u64>();
+        }
+        println!("composited (pixel, Gaussian) pairs: {:.1} M per panorama", composites as f64 / 1e6);
+        println!("pixel evaluations in contribution rectangles: {:.1} M per panorama", evals as f64 / 1e6);
         println!("\nbreakdown, 100k Gaussians x 12 views, 3 channels: project {tp:.3} s, bin {tb:.3} s, sort+ranges {ts:.3} s, rasterize {tr:.3} s; {pairs} tile pairs");
     }
     println!("\n| Gaussians | channels | tiled panorama (median of 5) | naive baseline (median of 3) | ratio |");

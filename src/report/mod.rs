@@ -42,6 +42,12 @@ fn summary(lf: LazyFrame, by: &[&str]) -> LazyFrame {
 
 /// The report tables as text.
 pub fn report(root: &Path, worst: usize) -> Result<String> {
+    // Show whole tables unless the user configured polars' formatting.
+    for (k, v) in [("POLARS_FMT_MAX_COLS", "16"), ("POLARS_TABLE_WIDTH", "180"), ("POLARS_FMT_STR_LEN", "40")] {
+        if std::env::var_os(k).is_none() {
+            std::env::set_var(k, v);
+        }
+    }
     let lf = quality_frame(root)?;
     let mut out = String::new();
     let all = lf.clone().with_column(lit("all").alias("views_of"));

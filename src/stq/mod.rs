@@ -93,7 +93,7 @@ pub fn densities(points: &[[f32; 3]], k: usize) -> (Vec<f32>, Vec<u32>) {
         .enumerate()
         .with_min_len(512)
         .map(|(i, p)| {
-            let found = tree.query(p).nearest_n::<SquaredEuclidean<f32>>(q).execute();
+            let found = tree.query(p).nearest_n::<SquaredEuclidean<f32>>(q).unsorted().execute();
             // Drop the point itself; with exact duplicates it may not come first.
             let mut nb: Vec<(f32, u32)> = found.iter().map(|r| (r.distance, r.item)).collect();
             match nb.iter().position(|&(_, it)| it as usize == i) {
