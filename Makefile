@@ -18,6 +18,7 @@ test:
 bench:
 	$(CARGO) bench --locked --bench simulator
 	$(CARGO) bench --locked --bench splat
+	$(CARGO) bench --locked --bench clip
 
 clean:
 	rm -rf out

@@ -4,6 +4,7 @@
 //! README for the stages, datasets and conventions.
 
 pub mod dataset;
+pub mod encoder;
 pub mod gaussians;
 pub mod geometry;
 pub mod inspect;

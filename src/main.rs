@@ -74,6 +74,26 @@ enum Command {
         #[arg(long, default_value = "0,0,0")]
         background: String,
     },
+    /// CLIP embeddings of PNG images (or a normalised NCHW .npy batch) → an embeddings Parquet.
+    Embed {
+        /// model.safetensors (Hugging Face names) or random:SEED.
+        #[arg(long, env = "UNITEDVLN_CLIP_WEIGHTS")]
+        weights: String,
+        /// Model size: a JSON object like {"hidden": 768, "intermediate": 3072, "layers": 12, "heads": 12, "patch": 16, "image": 224, "projection": 512} (default ViT-B/16).
+        #[arg(long)]
+        config: Option<String>,
+        /// PNG files or directories of them.
+        #[arg(long, num_args = 1..)]
+        images: Vec<PathBuf>,
+        /// An already-normalised (B, 3, 224, 224) float32 .npy batch instead of images.
+        #[arg(long)]
+        raw_npy: Option<PathBuf>,
+        /// Also write the patch grid: hidden (last-layer tokens) or projected.
+        #[arg(long)]
+        patch_grid: Option<String>,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Tables of render quality over ROOT/quality (polars), and an optional gallery.
     Report {
         root: PathBuf,
@@ -87,6 +107,10 @@ enum Command {
         #[arg(long, default_value_t = 8)]
         gallery_views: usize,
     },
+    /// Stage `encode`: CLIP patch features placed at their depth (trajectories → feature_cloud).
+    Encode(RunArgs),
+    /// Stage `targets`: CLIP embeddings of the ground truth of every rendered view (renders → clip_targets).
+    Targets(RunArgs),
     /// List, print or check dataset schemas.
     Schema {
         #[command(subcommand)]
@@ -205,6 +229,36 @@ fn splat(
     Ok(())
 }
 
+fn embed(
+    weights: &str,
+    config: Option<&str>,
+    images: &[PathBuf],
+    raw_npy: Option<&Path>,
+    patch_grid: Option<&str>,
+    out: &Path,
+) -> Result<()> {
+    use unitedvln::encoder::{files, ClipConfig, ClipVision, PatchFeatures, Weights};
+    let cfg: ClipConfig = match config {
+        Some(c) => serde_json::from_str(c).map_err(|e| anyhow::anyhow!("--config: {e}"))?,
+        None => ClipConfig::default(),
+    };
+    let kind = match patch_grid {
+        None => None,
+        Some("hidden") => Some(PatchFeatures::Hidden),
+        Some("projected") => Some(PatchFeatures::Projected),
+        Some(other) => bail!("--patch-grid: '{other}' is not hidden or projected"),
+    };
+    let enc = ClipVision::load(&Weights::parse(weights)?, &cfg)?;
+    let (names, batch) = match (raw_npy, images.is_empty()) {
+        (Some(p), true) => files::load_npy(&enc, p)?,
+        (None, false) => files::load_images(&enc, &files::image_files(images)?)?,
+        _ => bail!("embed: give either --images or --raw-npy"),
+    };
+    files::embed_batch(&enc, &names, &batch, kind, out)?;
+    println!("{}: {} embeddings", out.display(), names.len());
+    Ok(())
+}
+
 /// The dataset a file belongs to: its metadata, else its directory name.
 fn dataset_of(f: &Path) -> Result<String> {
     let file = std::fs::File::open(f).with_context(|| format!("opening {}", f.display()))?;
@@ -232,6 +286,8 @@ fn main() -> ExitCode {
         Command::Gaussians(a) => run(a, Some(StageName::Gaussians)),
         Command::Render(a) => run(a, Some(StageName::Render)),
         Command::Quality(a) => run(a, Some(StageName::Quality)),
+        Command::Encode(a) => run(a, Some(StageName::Encode)),
+        Command::Targets(a) => run(a, Some(StageName::Targets)),
         Command::Schema { action } => match action {
             SchemaAction::List => {
                 for s in dataset::schema::all() {
@@ -244,6 +300,9 @@ fn main() -> ExitCode {
         },
         Command::Splat { gaussians, cameras, out, episode, step, alpha_max, background } => {
             splat(gaussians, cameras, out, episode.as_deref(), *step, *alpha_max, background)
+        }
+        Command::Embed { weights, config, images, raw_npy, patch_grid, out } => {
+            embed(weights, config.as_deref(), images, raw_npy.as_deref(), patch_grid.as_deref(), out)
         }
         Command::Report { root, worst, gallery, gallery_views } => {
             unitedvln::report::report(root, *worst).and_then(|text| {

@@ -22,11 +22,11 @@ fn second_run_skips_everything_and_leaves_files_untouched() {
     let (p, out) = (p.to_str().unwrap().to_string(), dir.path().join("out"));
     let o = out.to_str().unwrap();
     let first = run(&["run", &p, "--out", o]);
-    assert_eq!(first.matches(": wrote ").count(), 7, "{first}");
+    assert_eq!(first.matches(": wrote ").count(), 9, "{first}");
     let before = common::snapshot(&out);
     std::thread::sleep(std::time::Duration::from_millis(20));
     let second = run(&["run", &p, "--out", o]);
-    assert_eq!(second.matches("up to date, skipped").count(), 7, "{second}");
+    assert_eq!(second.matches("up to date, skipped").count(), 9, "{second}");
     assert_eq!(second.matches(": wrote ").count(), 0, "{second}");
     let after = common::snapshot(&out);
     assert_eq!(before.len(), after.len());
@@ -49,7 +49,7 @@ fn second_run_skips_everything_and_leaves_files_untouched() {
 
     // --force redoes every part, with the same bytes.
     let forced = run(&["run", &p, "--out", o, "--force"]);
-    assert_eq!(forced.matches(": wrote ").count(), 7);
+    assert_eq!(forced.matches(": wrote ").count(), 9);
     for (a, b) in before.iter().zip(&common::snapshot(&out)) {
         assert!(a.1 == b.1, "{} differs after --force", a.0);
     }
@@ -64,8 +64,8 @@ fn a_config_change_redoes_only_the_stages_it_affects() {
     let voxel = common::TINY.to_string() + "\n[project]\nvoxel_size = 0.05\n";
     let p2 = common::write_pipeline(dir.path(), "voxel.toml", &voxel);
     let log = run(&["run", p2.to_str().unwrap(), "--out", o.to_str().unwrap()]);
-    assert_eq!(log.matches("up to date, skipped").count(), 2, "{log}");
-    for stage in ["project", "stq", "gaussians", "render", "quality"] {
+    assert_eq!(log.matches("up to date, skipped").count(), 3, "episodes, simulate and encode: {log}");
+    for stage in ["project", "stq", "gaussians", "render", "quality", "targets"] {
         assert!(log.contains(&format!("{stage} 0/1: wrote")), "{stage} is downstream of the change: {log}");
     }
     let m = Manifest::read(&o.join("point_cloud")).unwrap().unwrap();
@@ -88,13 +88,14 @@ fn one_shard_runs_alone() {
     let total: u64 = m.parts.values().map(|e| e.info.rows).sum();
     assert_eq!(total, 8, "every episode lands in exactly one shard");
     let log = run(&["run", p.to_str().unwrap(), "--out", o.to_str().unwrap(), "--shard", "1/3"]);
-    assert_eq!(log.matches("up to date, skipped").count(), 7, "{log}");
+    assert_eq!(log.matches("up to date, skipped").count(), 9, "{log}");
 }
 
 #[test]
 fn a_bad_row_fails_naming_file_and_row_with_no_partial_output() {
     let dir = tempfile::tempdir().unwrap();
-    let cfg = common::TINY.replace(", \"project\", \"stq\", \"gaussians\", \"render\", \"quality\"]", "]");
+    let cfg = common::TINY
+        .replace(", \"project\", \"encode\", \"stq\", \"gaussians\", \"render\", \"quality\", \"targets\"]", "]");
     assert!(cfg.contains("stages = [\"episodes\", \"simulate\"]"));
     let p = common::write_pipeline(dir.path(), "sim.toml", &cfg);
     let o = dir.path().join("out");

@@ -70,12 +70,24 @@ pub struct PartWriter {
 impl PartWriter {
     /// `row_group_rows` bounds memory while writing and sets the unit of parallel reads.
     pub fn create(path: &Path, spec: &DatasetSpec, row_group_rows: usize) -> Result<Self> {
+        Self::create_sized(path, spec, &[], row_group_rows)
+    }
+
+    /// As [`PartWriter::create`], with the sizes of the spec's `"size": "any"` columns.
+    pub fn create_sized(path: &Path, spec: &DatasetSpec, sizes: &[(&str, i32)], row_group_rows: usize) -> Result<Self> {
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         }
         let tmp = tmp_path(path);
         let file = File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-        let schema = spec.arrow_schema();
+        let schema = spec.arrow_schema_sized(sizes);
+        if schema
+            .fields()
+            .iter()
+            .any(|f| matches!(f.data_type(), arrow::datatypes::DataType::FixedSizeList(_, n) if *n < 0))
+        {
+            bail!("internal: {} needs the size of its \"any\"-sized columns", spec.dataset);
+        }
         // A fixed created_by and no timestamps: the same rows give the same bytes.
         let props = WriterProperties::builder()
             .set_created_by(format!("unitedvln {}", env!("CARGO_PKG_VERSION")))

@@ -18,6 +18,9 @@ const SCHEMA_FILES: &[(&str, &str)] = &[
     ("renders", include_str!("../../schemas/renders.json")),
     ("quality", include_str!("../../schemas/quality.json")),
     ("splat_views", include_str!("../../schemas/splat_views.json")),
+    ("feature_cloud", include_str!("../../schemas/feature_cloud.json")),
+    ("clip_targets", include_str!("../../schemas/clip_targets.json")),
+    ("embeddings", include_str!("../../schemas/embeddings.json")),
 ];
 
 #[derive(Debug, Clone)]
@@ -42,8 +45,24 @@ pub struct DatasetSpec {
 impl DatasetSpec {
     /// The Arrow schema, with the dataset name and schema version in its metadata.
     pub fn arrow_schema(&self) -> Arc<Schema> {
-        let fields: Vec<Field> =
-            self.columns.iter().map(|c| Field::new(&c.name, c.data_type.clone(), c.nullable)).collect();
+        self.arrow_schema_sized(&[])
+    }
+
+    /// The Arrow schema with the sizes of `"size": "any"` columns filled in.
+    pub fn arrow_schema_sized(&self, sizes: &[(&str, i32)]) -> Arc<Schema> {
+        let fields: Vec<Field> = self
+            .columns
+            .iter()
+            .map(|c| {
+                let t = match (&c.data_type, sizes.iter().find(|(n, _)| *n == c.name)) {
+                    (DataType::FixedSizeList(item, ANY_SIZE), Some(&(_, n))) => {
+                        DataType::FixedSizeList(item.clone(), n)
+                    }
+                    (t, _) => t.clone(),
+                };
+                Field::new(&c.name, t, c.nullable)
+            })
+            .collect();
         let mut meta = std::collections::HashMap::new();
         meta.insert(META_DATASET.to_string(), self.dataset.clone());
         meta.insert(META_VERSION.to_string(), self.version.to_string());
@@ -100,6 +119,9 @@ impl DatasetSpec {
     }
 }
 
+/// The size of a `"size": "any"` fixed-size list in a spec.
+pub const ANY_SIZE: i32 = -1;
+
 pub const META_DATASET: &str = "unitedvln.dataset";
 pub const META_VERSION: &str = "unitedvln.schema_version";
 
@@ -111,7 +133,9 @@ fn same_type(a: &DataType, b: &DataType) -> bool {
             x.is_nullable() == y.is_nullable() && same_type(x.data_type(), y.data_type())
         }
         (DataType::FixedSizeList(x, n), DataType::FixedSizeList(y, m)) => {
-            n == m && x.is_nullable() == y.is_nullable() && same_type(x.data_type(), y.data_type())
+            (n == m || *m == ANY_SIZE || *n == ANY_SIZE)
+                && x.is_nullable() == y.is_nullable()
+                && same_type(x.data_type(), y.data_type())
         }
         (DataType::Struct(x), DataType::Struct(y)) => {
             x.len() == y.len()
@@ -169,10 +193,13 @@ fn parse_type(v: &Value, at: &str) -> Result<DataType> {
             if let Some(item) = o.get("list") {
                 Ok(DataType::List(Arc::new(Field::new("item", parse_type(item, at)?, false))))
             } else if let Some(item) = o.get("fixed_size_list") {
-                let n = o
-                    .get("size")
-                    .and_then(Value::as_i64)
-                    .ok_or_else(|| anyhow!("{at}: fixed_size_list needs 'size'"))?;
+                // "any": the width is set by the configuration (feature sizes); it matches any size.
+                let n = match o.get("size") {
+                    Some(Value::String(s)) if s == "any" => ANY_SIZE as i64,
+                    other => other
+                        .and_then(Value::as_i64)
+                        .ok_or_else(|| anyhow!("{at}: fixed_size_list needs 'size' (a number or \"any\")"))?,
+                };
                 Ok(DataType::FixedSizeList(Arc::new(Field::new("item", parse_type(item, at)?, false)), n as i32))
             } else if let Some(Value::Array(fields)) = o.get("struct") {
                 let fs: Result<Vec<Field>> = fields

@@ -19,6 +19,8 @@ pub enum StageName {
     Gaussians,
     Render,
     Quality,
+    Encode,
+    Targets,
 }
 
 impl StageName {
@@ -31,6 +33,8 @@ impl StageName {
             StageName::Gaussians => "gaussians",
             StageName::Render => "render",
             StageName::Quality => "quality",
+            StageName::Encode => "encode",
+            StageName::Targets => "targets",
         }
     }
 }
@@ -51,6 +55,8 @@ pub struct PipelineConfig {
     pub gaussians: crate::gaussians::AnalyticInitialiser,
     #[serde(default)]
     pub render: crate::stages::render::RenderConfig,
+    #[serde(default)]
+    pub encoder: crate::stages::encode::EncoderSettings,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -248,6 +254,22 @@ impl PipelineConfig {
         if !(g.opacity > 0.0 && g.opacity <= 1.0) {
             bail!("gaussians.opacity must be in (0, 1] (got {})", g.opacity);
         }
+        let e = &self.encoder;
+        let m = &e.model;
+        if m.hidden == 0 || m.heads == 0 || m.hidden % m.heads != 0 {
+            bail!(
+                "encoder.model.hidden must be a positive multiple of encoder.model.heads (got {}, {})",
+                m.hidden,
+                m.heads
+            );
+        }
+        if m.patch == 0 || m.image % m.patch != 0 || m.layers == 0 || m.intermediate == 0 || m.projection == 0 {
+            bail!("encoder.model: image must be a multiple of patch and every size positive");
+        }
+        if e.batch_views == 0 {
+            bail!("encoder.batch_views must be positive");
+        }
+        crate::encoder::Weights::parse(&e.weights).map_err(|err| anyhow::anyhow!("encoder.weights: {err}"))?;
         let r = &self.render;
         if r.random_targets > 3 {
             bail!("render.random_targets must be at most 3 (got {})", r.random_targets);

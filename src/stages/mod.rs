@@ -1,5 +1,6 @@
 //! One module per stage; each reads one dataset (or none) and writes one.
 
+pub mod encode;
 pub mod episodes;
 pub mod gaussians;
 pub mod project;
@@ -7,6 +8,7 @@ pub mod quality;
 pub mod render;
 pub mod simulate;
 pub mod stq;
+pub mod targets;
 
 use crate::pipeline::{Stage, StageName};
 
@@ -19,5 +21,7 @@ pub fn stage(name: StageName) -> &'static dyn Stage {
         StageName::Gaussians => &gaussians::GaussiansStage,
         StageName::Render => &render::RenderStage,
         StageName::Quality => &quality::QualityStage,
+        StageName::Encode => &encode::EncodeStage,
+        StageName::Targets => &targets::TargetsStage,
     }
 }

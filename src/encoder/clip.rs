@@ -1,0 +1,254 @@
+//! CLIP's vision tower on candle: candle-transformers' `ClipVisionTransformer` with a
+//! hand-built config (ViT-B/16 by default), Hugging Face tensor names, and the visual
+//! projection.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{anyhow, bail, Context, Result};
+use candle_core::{DType, Device, IndexOp, Tensor, D};
+use candle_nn::{Module, VarBuilder};
+use candle_transformers::models::clip::text_model::Activation;
+use candle_transformers::models::clip::vision_model::{ClipVisionConfig, ClipVisionTransformer};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+/// Architecture of the vision tower.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ClipConfig {
+    pub hidden: usize,
+    pub intermediate: usize,
+    pub layers: usize,
+    pub heads: usize,
+    pub patch: usize,
+    pub image: usize,
+    pub projection: usize,
+}
+
+impl Default for ClipConfig {
+    /// openai/clip-vit-base-patch16.
+    fn default() -> Self {
+        ClipConfig { hidden: 768, intermediate: 3072, layers: 12, heads: 12, patch: 16, image: 224, projection: 512 }
+    }
+}
+
+impl ClipConfig {
+    pub fn grid(&self) -> usize {
+        self.image / self.patch
+    }
+
+    fn vision(&self) -> ClipVisionConfig {
+        ClipVisionConfig {
+            embed_dim: self.hidden,
+            activation: Activation::QuickGelu,
+            intermediate_size: self.intermediate,
+            num_hidden_layers: self.layers,
+            num_attention_heads: self.heads,
+            projection_dim: self.projection,
+            num_channels: 3,
+            image_size: self.image,
+            patch_size: self.patch,
+        }
+    }
+
+    /// Every tensor the model reads, with its shape (Hugging Face names, `pre_layrnorm`
+    /// typo included).
+    pub fn tensor_shapes(&self) -> Vec<(String, Vec<usize>)> {
+        let (d, f, p) = (self.hidden, self.intermediate, self.patch);
+        let tokens = self.grid() * self.grid() + 1;
+        let mut t = vec![
+            ("vision_model.embeddings.class_embedding".to_string(), vec![d]),
+            ("vision_model.embeddings.patch_embedding.weight".to_string(), vec![d, 3, p, p]),
+            ("vision_model.embeddings.position_embedding.weight".to_string(), vec![tokens, d]),
+            ("vision_model.pre_layrnorm.weight".to_string(), vec![d]),
+            ("vision_model.pre_layrnorm.bias".to_string(), vec![d]),
+        ];
+        for l in 0..self.layers {
+            let pre = format!("vision_model.encoder.layers.{l}");
+            for proj in ["q_proj", "k_proj", "v_proj", "out_proj"] {
+                t.push((format!("{pre}.self_attn.{proj}.weight"), vec![d, d]));
+                t.push((format!("{pre}.self_attn.{proj}.bias"), vec![d]));
+            }
+            for ln in ["layer_norm1", "layer_norm2"] {
+                t.push((format!("{pre}.{ln}.weight"), vec![d]));
+                t.push((format!("{pre}.{ln}.bias"), vec![d]));
+            }
+            t.push((format!("{pre}.mlp.fc1.weight"), vec![f, d]));
+            t.push((format!("{pre}.mlp.fc1.bias"), vec![f]));
+            t.push((format!("{pre}.mlp.fc2.weight"), vec![d, f]));
+            t.push((format!("{pre}.mlp.fc2.bias"), vec![d]));
+        }
+        t.push(("vision_model.post_layernorm.weight".to_string(), vec![d]));
+        t.push(("vision_model.post_layernorm.bias".to_string(), vec![d]));
+        t.push(("visual_projection.weight".to_string(), vec![self.projection, d]));
+        t
+    }
+}
+
+/// Where the weights come from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Weights {
+    /// A Hugging Face `model.safetensors` (only `vision_model.*` and `visual_projection.weight` are read).
+    File(PathBuf),
+    /// Seeded random weights: the right architecture, meaningless features (smoke runs, tests).
+    Random(u64),
+}
+
+impl Weights {
+    /// `random:SEED` or a path.
+    pub fn parse(s: &str) -> Result<Weights> {
+        match s.strip_prefix("random:") {
+            Some(seed) => Ok(Weights::Random(
+                seed.parse().map_err(|_| anyhow!("encoder weights '{s}': the seed after random: is not an integer"))?,
+            )),
+            None => Ok(Weights::File(PathBuf::from(s))),
+        }
+    }
+
+    /// What the manifest records: the path and sha256, or the seed.
+    pub fn describe(&self) -> Result<serde_json::Value> {
+        Ok(match self {
+            Weights::File(p) => {
+                serde_json::json!({ "path": p.display().to_string(), "sha256": crate::dataset::io::sha256_file(p)? })
+            }
+            Weights::Random(seed) => {
+                serde_json::json!({ "random_seed": seed, "warning": "random weights: features are meaningless" })
+            }
+        })
+    }
+}
+
+/// Which patch features the grid holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PatchFeatures {
+    /// Last-layer patch tokens (hidden-sized; the paper's default).
+    Hidden,
+    /// Post-layernorm and visual projection of the patch tokens (projection-sized; as HNR).
+    Projected,
+}
+
+pub struct ClipOutput {
+    /// (B, 1 + G², hidden): the last layer's tokens, class token first (HF `last_hidden_state`).
+    pub last_hidden: Tensor,
+    /// (B, hidden): post-layernorm class token (HF `pooler_output`).
+    pub pooled: Tensor,
+    /// (B, projection): visual projection of `pooled` (HF `image_embeds`, not normalised).
+    pub image_embeds: Tensor,
+}
+
+pub struct ClipVision {
+    pub config: ClipConfig,
+    model: ClipVisionTransformer,
+    post_layernorm: candle_nn::LayerNorm,
+    projection: candle_nn::Linear,
+    pub device: Device,
+}
+
+fn random_tensors(config: &ClipConfig, seed: u64, device: &Device) -> Result<HashMap<String, Tensor>> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut out = HashMap::new();
+    for (name, shape) in config.tensor_shapes() {
+        let n: usize = shape.iter().product();
+        let gain = name.ends_with("norm1.weight")
+            || name.ends_with("norm2.weight")
+            || name.ends_with("layernorm.weight")
+            || name.ends_with("layrnorm.weight");
+        let values: Vec<f32> = (0..n)
+            .map(|_| {
+                // Box–Muller from two uniforms, σ = 0.02 (the HF initialiser's scale).
+                let (u1, u2): (f64, f64) = (rng.random::<f64>().max(1e-12), rng.random());
+                let z = (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
+                (if gain { 1.0 } else { 0.0 } + 0.02 * z) as f32
+            })
+            .collect();
+        out.insert(name, Tensor::from_vec(values, shape, device)?);
+    }
+    Ok(out)
+}
+
+/// Checks that a weights file has every tensor with the right shape; errors name the path
+/// and the first missing or mis-shaped tensor.
+pub fn check_weights(path: &Path, config: &ClipConfig) -> Result<()> {
+    // SAFETY: the file is only read; mapping it is how candle loads safetensors.
+    let st = unsafe { candle_core::safetensors::MmapedSafetensors::new(path) }
+        .map_err(|e| anyhow!("{}: not a readable safetensors file: {e}", path.display()))?;
+    for (name, shape) in config.tensor_shapes() {
+        let t =
+            st.get(&name).map_err(|_| anyhow!("{}: missing tensor '{name}' (want shape {shape:?})", path.display()))?;
+        if t.shape() != shape.as_slice() {
+            bail!(
+                "{}: tensor '{name}' has shape {:?}, the configured model wants {shape:?}",
+                path.display(),
+                t.shape()
+            );
+        }
+    }
+    Ok(())
+}
+
+impl ClipVision {
+    pub fn load(weights: &Weights, config: &ClipConfig) -> Result<ClipVision> {
+        if config.hidden % config.heads != 0 || config.image % config.patch != 0 {
+            bail!("encoder config: hidden must be a multiple of heads and image of patch");
+        }
+        let device = Device::Cpu;
+        let vb = match weights {
+            Weights::File(p) => {
+                check_weights(p, config)?;
+                // SAFETY: as above.
+                unsafe { VarBuilder::from_mmaped_safetensors(&[p], DType::F32, &device) }
+                    .with_context(|| format!("loading {}", p.display()))?
+            }
+            Weights::Random(seed) => {
+                VarBuilder::from_tensors(random_tensors(config, *seed, &device)?, DType::F32, &device)
+            }
+        };
+        let model = ClipVisionTransformer::new(vb.pp("vision_model"), &config.vision())?;
+        let post_layernorm = candle_nn::layer_norm(config.hidden, 1e-5, vb.pp("vision_model.post_layernorm"))?;
+        let projection = candle_nn::linear_no_bias(config.hidden, config.projection, vb.pp("visual_projection"))?;
+        Ok(ClipVision { config: config.clone(), model, post_layernorm, projection, device })
+    }
+
+    /// Runs a normalised (B, 3, image, image) batch.
+    pub fn forward(&self, pixels: &Tensor) -> Result<ClipOutput> {
+        let states = self.model.output_hidden_states(pixels)?;
+        // output_hidden_states: every layer's output, then the pooled class token.
+        let pooled = states.last().ok_or_else(|| anyhow!("no outputs"))?.clone();
+        let last_hidden = states[states.len() - 2].clone();
+        let image_embeds = self.projection.forward(&pooled)?;
+        Ok(ClipOutput { last_hidden, pooled, image_embeds })
+    }
+
+    /// (B, G, G, C) patch features, row-major over the patch grid.
+    pub fn patch_grid(&self, out: &ClipOutput, kind: PatchFeatures) -> Result<Tensor> {
+        let g = self.config.grid();
+        let tokens = out.last_hidden.i((.., 1.., ..))?;
+        let feats = match kind {
+            PatchFeatures::Hidden => tokens,
+            PatchFeatures::Projected => self.projection.forward(&self.post_layernorm.forward(&tokens)?)?,
+        };
+        let (b, _, c) = feats.dims3()?;
+        Ok(feats.reshape((b, g, g, c))?)
+    }
+
+    /// Row-major f32 pixels (B × 3 × image × image) as a tensor.
+    pub fn batch(&self, pixels: Vec<f32>, n: usize) -> Result<Tensor> {
+        let s = self.config.image;
+        Ok(Tensor::from_vec(pixels, (n, 3, s, s), &self.device)?)
+    }
+}
+
+/// L2-normalises the rows of a (B, C) tensor.
+pub fn l2_normalise(x: &Tensor) -> Result<Tensor> {
+    let norm = x.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?;
+    Ok(x.broadcast_div(&norm)?)
+}
+
+/// A short fingerprint of a config, for manifests.
+pub fn config_id(c: &ClipConfig) -> String {
+    hex::encode(&Sha256::digest(serde_json::to_string(c).unwrap_or_default().as_bytes())[..8])
+}

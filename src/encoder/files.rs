@@ -1,0 +1,121 @@
+//! `unitedvln embed`: PNG files or an already-normalised NCHW .npy batch in, an
+//! `embeddings` Parquet out, so the encoder can be checked against any CLIP implementation.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{anyhow, bail, Context, Result};
+use arrow::array::{ArrayRef, FixedSizeListArray, Float32Array, RecordBatch, StringArray, UInt32Array};
+use arrow::datatypes::{DataType, Field};
+use candle_core::Tensor;
+
+use super::clip::l2_normalise;
+use super::preprocess::clip_preprocess;
+use super::{ClipVision, PatchFeatures};
+use crate::dataset::arrays::{list, spec_type};
+use crate::dataset::{self, PartWriter};
+
+/// Decodes an 8-bit RGB or RGBA PNG to RGB.
+pub fn read_png(path: &Path) -> Result<(Vec<u8>, usize, usize)> {
+    let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let mut decoder = png::Decoder::new(std::io::BufReader::new(file));
+    decoder.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
+    let mut reader = decoder.read_info().map_err(|e| anyhow!("{}: not a readable PNG: {e}", path.display()))?;
+    let mut buf = vec![0; reader.output_buffer_size().ok_or_else(|| anyhow!("{}: image too large", path.display()))?];
+    let info = reader.next_frame(&mut buf).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+    let (w, h) = (info.width as usize, info.height as usize);
+    let rgb = match info.color_type {
+        png::ColorType::Rgb => buf[..w * h * 3].to_vec(),
+        png::ColorType::Rgba => buf[..w * h * 4].chunks(4).flat_map(|p| [p[0], p[1], p[2]]).collect(),
+        png::ColorType::Grayscale => buf[..w * h].iter().flat_map(|&g| [g, g, g]).collect(),
+        png::ColorType::GrayscaleAlpha => buf[..w * h * 2].chunks(2).flat_map(|p| [p[0], p[0], p[0]]).collect(),
+        other => bail!("{}: unsupported PNG colour type {other:?}", path.display()),
+    };
+    Ok((rgb, w, h))
+}
+
+/// The PNG files named, or those in the directories named (sorted by name).
+pub fn image_files(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    for p in inputs {
+        if p.is_dir() {
+            let mut files: Vec<PathBuf> = std::fs::read_dir(p)
+                .with_context(|| format!("reading {}", p.display()))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|f| f.extension().is_some_and(|x| x.eq_ignore_ascii_case("png")))
+                .collect();
+            files.sort();
+            out.extend(files);
+        } else {
+            out.push(p.clone());
+        }
+    }
+    if out.is_empty() {
+        bail!("embed: no PNG images in {:?}", inputs);
+    }
+    Ok(out)
+}
+
+/// Embeds `names` with their (B, 3, S, S) normalised batch and writes the Parquet.
+pub fn embed_batch(
+    enc: &ClipVision,
+    names: &[String],
+    pixels: &Tensor,
+    patch_grid: Option<PatchFeatures>,
+    out: &Path,
+) -> Result<()> {
+    let o = enc.forward(pixels)?;
+    let n = names.len();
+    let emb: Vec<f32> = l2_normalise(&o.image_embeds)?.flatten_all()?.to_vec1()?;
+    let pooled: Vec<f32> = o.pooled.flatten_all()?.to_vec1()?;
+    let spec = dataset::spec("embeddings")?;
+    let (pe, hd) = (enc.config.projection, enc.config.hidden);
+    let mut writer =
+        PartWriter::create_sized(out, spec, &[("image_embeds", pe as i32), ("pooled", hd as i32)], 1 << 12)?;
+    let item = || Arc::new(Field::new("item", DataType::Float32, false));
+    let grid: ArrayRef = match patch_grid {
+        Some(kind) => {
+            let g: Vec<f32> = enc.patch_grid(&o, kind)?.flatten_all()?.to_vec1()?;
+            let per = g.len() / n.max(1);
+            list(spec_type(spec, "patch_grid"), &vec![per; n], Arc::new(Float32Array::from(g)))?
+        }
+        None => arrow::array::new_null_array(spec_type(spec, "patch_grid"), n),
+    };
+    let columns: Vec<ArrayRef> = vec![
+        Arc::new(UInt32Array::from_iter_values(0..n as u32)),
+        Arc::new(StringArray::from_iter_values(names.iter())),
+        Arc::new(FixedSizeListArray::try_new(item(), pe as i32, Arc::new(Float32Array::from(emb)), None)?),
+        Arc::new(FixedSizeListArray::try_new(item(), hd as i32, Arc::new(Float32Array::from(pooled)), None)?),
+        grid,
+    ];
+    writer.write(&RecordBatch::try_new(writer.schema(), columns)?)?;
+    writer.finish()?;
+    Ok(())
+}
+
+/// PNG files → preprocessed batch.
+pub fn load_images(enc: &ClipVision, files: &[PathBuf]) -> Result<(Vec<String>, Tensor)> {
+    let mut pixels = Vec::new();
+    let mut names = Vec::new();
+    for f in files {
+        let (rgb, w, h) = read_png(f)?;
+        if w.min(h) < 2 {
+            bail!("{}: a {w}x{h} image is too small", f.display());
+        }
+        pixels.extend(clip_preprocess(&rgb, w, h, enc.config.image));
+        names.push(f.file_name().unwrap_or_default().to_string_lossy().to_string());
+    }
+    Ok((names, enc.batch(pixels, files.len())?))
+}
+
+/// An already-normalised (B, 3, S, S) float32 .npy batch.
+pub fn load_npy(enc: &ClipVision, path: &Path) -> Result<(Vec<String>, Tensor)> {
+    let t = Tensor::read_npy(path)
+        .map_err(|e| anyhow!("{}: not a readable .npy: {e}", path.display()))?
+        .to_dtype(candle_core::DType::F32)?;
+    let s = enc.config.image;
+    match t.dims() {
+        [b, 3, h, w] if *h == s && *w == s => Ok(((0..*b).map(|i| format!("npy[{i}]")).collect(), t)),
+        dims => bail!("{}: shape {dims:?}, the encoder wants (B, 3, {s}, {s}) already normalised", path.display()),
+    }
+}

@@ -1,0 +1,117 @@
+//! `targets` stage (`renders` → `clip_targets`): the CLIP embedding of the ground truth of
+//! every rendered view, the target of the pre-training feature loss.
+
+use std::sync::Arc;
+
+use anyhow::Result;
+use arrow::array::{
+    Array, ArrayRef, FixedSizeListArray, Float32Array, ListArray, RecordBatch, UInt32Array, UInt8Array,
+};
+use arrow::datatypes::{DataType, Field};
+
+use crate::dataset::arrays::{list, spec_type};
+use crate::dataset::{self, column, open_part, PartWriter};
+use crate::encoder::clip::l2_normalise;
+use crate::encoder::preprocess::clip_preprocess;
+use crate::encoder::{ClipVision, Weights};
+use crate::pipeline::{PipelineConfig, ShardContext, ShardOutput, Stage, StageName};
+use crate::progress::Progress;
+
+pub struct TargetsStage;
+
+impl Stage for TargetsStage {
+    fn name(&self) -> StageName {
+        StageName::Targets
+    }
+    fn inputs(&self) -> &'static [&'static str] {
+        &["renders"]
+    }
+    fn output(&self) -> &'static str {
+        "clip_targets"
+    }
+    fn config(&self, cfg: &PipelineConfig) -> serde_json::Value {
+        let weights = cfg
+            .encoder
+            .resolved_weights()
+            .and_then(|w| w.describe())
+            .unwrap_or_else(|e| serde_json::json!({ "error": e.to_string() }));
+        serde_json::json!({ "encoder": cfg.encoder, "weights": weights })
+    }
+
+    fn run_shard(&self, ctx: &ShardContext) -> Result<ShardOutput> {
+        let set = &ctx.config.encoder;
+        let weights = set.resolved_weights()?;
+        if let Weights::Random(seed) = weights {
+            tracing::warn!("targets: random encoder weights (seed {seed}): embeddings are meaningless");
+        }
+        let enc = ClipVision::load(&weights, &set.model)?;
+        let input = ctx.input(0);
+        let size = set.model.projection;
+        let spec = dataset::spec("clip_targets")?;
+        let mut writer = PartWriter::create_sized(&ctx.output, spec, &[("embedding", size as i32)], 1 << 14)?;
+        let reader = open_part(input, dataset::spec("renders")?, set.batch_views.max(1))?;
+        let mut progress = Progress::new(format!("targets {}/{}", ctx.shard, ctx.shards), 0, "views");
+        let mut row = 0usize;
+        for batch in reader {
+            let batch = batch?;
+            let (w, h) =
+                (column::<UInt32Array>(&batch, "width", input)?, column::<UInt32Array>(&batch, "height", input)?);
+            let gt = column::<ListArray>(&batch, "gt_rgb", input)?;
+            let n = batch.num_rows();
+            let mut pixels = Vec::new();
+            for r in 0..n {
+                let (ww, hh) = (w.value(r) as usize, h.value(r) as usize);
+                let img = gt.value(r);
+                let img = img.as_any().downcast_ref::<UInt8Array>().expect("schema checked");
+                if img.len() != ww * hh * 3 {
+                    anyhow::bail!(
+                        "{}: row {}: gt_rgb has {} values, width x height x 3 = {}",
+                        input.display(),
+                        row + r,
+                        img.len(),
+                        ww * hh * 3
+                    );
+                }
+                pixels.extend(clip_preprocess(img.values(), ww, hh, set.model.image));
+            }
+            let out = enc.forward(&enc.batch(pixels, n)?)?;
+            let emb: Vec<f32> = l2_normalise(&out.image_embeds)?.flatten_all()?.to_vec1()?;
+            let grid: Option<Vec<f32>> = if set.target_patch_grid {
+                Some(enc.patch_grid(&out, set.patch_features)?.flatten_all()?.to_vec1()?)
+            } else {
+                None
+            };
+            let keep = |name: &str| -> Result<ArrayRef> {
+                Ok(batch
+                    .column_by_name(name)
+                    .ok_or_else(|| anyhow::anyhow!("{}: missing column '{name}'", input.display()))?
+                    .clone())
+            };
+            let item = Arc::new(Field::new("item", DataType::Float32, false));
+            let embedding = FixedSizeListArray::try_new(item, size as i32, Arc::new(Float32Array::from(emb)), None)?;
+            let grid_col: ArrayRef = match grid {
+                Some(g) => {
+                    let per = g.len() / n.max(1);
+                    list(spec_type(spec, "patch_grid"), &vec![per; n], Arc::new(Float32Array::from(g)))?
+                }
+                None => arrow::array::new_null_array(spec_type(spec, "patch_grid"), n),
+            };
+            let columns: Vec<ArrayRef> = vec![
+                keep("episode_id")?,
+                keep("step")?,
+                keep("target")?,
+                keep("kind")?,
+                keep("candidate")?,
+                keep("view")?,
+                Arc::new(embedding),
+                grid_col,
+            ];
+            writer.write(&RecordBatch::try_new(writer.schema(), columns)?)?;
+            row += n;
+            progress.inc(n as u64);
+        }
+        progress.finish();
+        let info = writer.finish()?;
+        Ok(ShardOutput { info, stats: [("views".to_string(), row as u64)].into() })
+    }
+}

@@ -1,0 +1,207 @@
+//! The CLIP vision encoder and preprocessing against Hugging Face transformers
+//! (tools/clip_golden.py): a tiny random CLIPVisionModelWithProjection with every tensor
+//! perturbed, and CLIPImageProcessor on three images of different sizes and aspect ratios.
+
+use unitedvln::encoder::clip::{check_weights, l2_normalise};
+use unitedvln::encoder::preprocess::clip_preprocess;
+use unitedvln::encoder::{ClipConfig, ClipVision, PatchFeatures, Weights};
+
+const DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/clip");
+
+fn meta() -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(format!("{DIR}/meta.json")).unwrap()).unwrap()
+}
+
+fn f32s(path: &str) -> Vec<f32> {
+    std::fs::read(path).unwrap().chunks(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+}
+
+fn tiny() -> ClipConfig {
+    ClipConfig { hidden: 64, intermediate: 128, layers: 2, heads: 4, patch: 16, image: 224, projection: 32 }
+}
+
+/// The same formula as input_batch() in tools/clip_golden.py.
+fn input_batch(n: usize, size: usize) -> Vec<f32> {
+    let mut v = Vec::with_capacity(n * 3 * size * size);
+    for b in 0..n {
+        for c in 0..3 {
+            for i in 0..size {
+                for j in 0..size {
+                    let (bf, cf, fi, fj) = (b as f64, c as f64, i as f64, j as f64);
+                    let x =
+                        1.5 * (0.1 * fi + 0.07 * fj + cf + 0.5 * bf).sin() + 0.3 * (0.013 * fi * fj / 7.0 + cf).cos();
+                    v.push(x as f32);
+                }
+            }
+        }
+    }
+    v
+}
+
+fn max_abs(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+}
+
+#[test]
+fn tiny_model_matches_transformers() {
+    let m = meta();
+    let enc = ClipVision::load(&Weights::File(format!("{DIR}/model.safetensors").into()), &tiny()).unwrap();
+    let x = enc.batch(input_batch(2, 224), 2).unwrap();
+    let out = enc.forward(&x).unwrap();
+    let gold = f32s(&format!("{DIR}/outputs.bin"));
+    let mut off = 0;
+    for a in m["arrays"].as_array().unwrap() {
+        let n: usize = a["shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).product();
+        let want = &gold[off..off + n];
+        off += n;
+        let got = match a["name"].as_str().unwrap() {
+            "last_hidden_state" => &out.last_hidden,
+            "pooler_output" => &out.pooled,
+            "image_embeds" => &out.image_embeds,
+            other => panic!("unexpected array {other}"),
+        };
+        let got: Vec<f32> = got.flatten_all().unwrap().to_vec1().unwrap();
+        let err = max_abs(&got, want);
+        eprintln!("{}: max abs error {err:e}", a["name"]);
+        assert!(err <= 1e-4, "{}: {err}", a["name"]);
+    }
+    // Normalised embeddings have unit length; the patch grid is the tokens after the class token.
+    let e: Vec<f32> = l2_normalise(&out.image_embeds).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    for row in e.chunks(32) {
+        assert!((row.iter().map(|v| v * v).sum::<f32>() - 1.0).abs() < 1e-5);
+    }
+    let grid = enc.patch_grid(&out, PatchFeatures::Hidden).unwrap();
+    assert_eq!(grid.dims(), &[2, 14, 14, 64]);
+    let g: Vec<f32> = grid.flatten_all().unwrap().to_vec1().unwrap();
+    let lh = &gold[..2 * 197 * 64];
+    // Patch (row 3, column 5) of image 1 is token 1 + 3·14 + 5.
+    let tok = 1 + 3 * 14 + 5;
+    assert!(
+        max_abs(&g[(196 + 3 * 14 + 5) * 64..(196 + 3 * 14 + 6) * 64], &lh[(197 + tok) * 64..(197 + tok + 1) * 64])
+            <= 1e-4
+    );
+    assert_eq!(enc.patch_grid(&out, PatchFeatures::Projected).unwrap().dims(), &[2, 14, 14, 32]);
+}
+
+#[test]
+fn preprocessing_matches_clip_image_processor() {
+    let m = meta();
+    let gold = f32s(&format!("{DIR}/preprocess.bin"));
+    let mut off = 0;
+    for im in m["images"].as_array().unwrap() {
+        let (w, h, k) = (
+            im["width"].as_u64().unwrap() as usize,
+            im["height"].as_u64().unwrap() as usize,
+            im["seed"].as_u64().unwrap() as usize,
+        );
+        // The same procedural image as image() in tools/clip_golden.py.
+        let mut img = vec![0u8; w * h * 3];
+        for i in 0..h {
+            for j in 0..w {
+                for c in 0..3 {
+                    img[(i * w + j) * 3 + c] =
+                        ((i * 7 + j * 13 + c * 50 + (i * j + k) % 17 + 40 * ((i / 9 + j / 11) % 2)) % 256) as u8;
+                }
+            }
+        }
+        let ours = clip_preprocess(&img, w, h, 224);
+        let n = 3 * 56 * 56;
+        let want = &gold[off..off + n];
+        off += n;
+        // Every 4th pixel in each direction was stored.
+        let mut worst = 0f32;
+        for c in 0..3 {
+            for i in 0..56 {
+                for j in 0..56 {
+                    let got = ours[(c * 224 + 4 * i) * 224 + 4 * j];
+                    let diff = (got - want[(c * 56 + i) * 56 + j]).abs() * unitedvln::encoder::preprocess::CLIP_STD[c];
+                    worst = worst.max(diff);
+                }
+            }
+        }
+        eprintln!("{w}x{h}: max difference {:.3}/255", worst * 255.0);
+        assert!(worst <= 1.0 / 255.0 + 1e-6, "{w}x{h}: {worst}");
+    }
+}
+
+#[test]
+fn a_missing_or_misshapen_tensor_is_named() {
+    use candle_core::{safetensors, Device, Tensor};
+    let dir = tempfile::tempdir().unwrap();
+    let src = format!("{DIR}/model.safetensors");
+    let mut tensors = safetensors::load(&src, &Device::Cpu).unwrap();
+    let name = "vision_model.encoder.layers.1.mlp.fc2.bias";
+    tensors.remove(name);
+    let p = dir.path().join("missing.safetensors");
+    safetensors::save(&tensors, &p).unwrap();
+    let err = check_weights(&p, &tiny()).unwrap_err().to_string();
+    assert!(err.contains(name) && err.contains("missing.safetensors"), "{err}");
+    assert!(ClipVision::load(&Weights::File(p.clone()), &tiny()).is_err());
+
+    let mut tensors = safetensors::load(&src, &Device::Cpu).unwrap();
+    tensors.insert(
+        "vision_model.embeddings.class_embedding".into(),
+        Tensor::zeros(63, candle_core::DType::F32, &Device::Cpu).unwrap(),
+    );
+    let p = dir.path().join("shape.safetensors");
+    safetensors::save(&tensors, &p).unwrap();
+    let err = check_weights(&p, &tiny()).unwrap_err().to_string();
+    assert!(err.contains("class_embedding") && err.contains("[63]"), "{err}");
+}
+
+#[test]
+fn random_weights_are_seeded() {
+    let a = ClipVision::load(&Weights::Random(3), &tiny()).unwrap();
+    let b = ClipVision::load(&Weights::Random(3), &tiny()).unwrap();
+    let c = ClipVision::load(&Weights::Random(4), &tiny()).unwrap();
+    let x = a.batch(input_batch(1, 224), 1).unwrap();
+    let f =
+        |e: &ClipVision| -> Vec<f32> { e.forward(&x).unwrap().image_embeds.flatten_all().unwrap().to_vec1().unwrap() };
+    assert_eq!(f(&a), f(&b));
+    assert_ne!(f(&a), f(&c));
+}
+
+#[test]
+fn embed_cli_matches_transformers_on_a_raw_batch() {
+    use arrow::array::{Array, FixedSizeListArray, Float32Array};
+    let dir = tempfile::tempdir().unwrap();
+    let npy = dir.path().join("batch.npy");
+    candle_core::Tensor::from_vec(input_batch(2, 224), (2, 3, 224, 224), &candle_core::Device::Cpu)
+        .unwrap()
+        .write_npy(&npy)
+        .unwrap();
+    let out = dir.path().join("e.parquet");
+    let cfg =
+        r#"{"hidden": 64, "intermediate": 128, "layers": 2, "heads": 4, "patch": 16, "image": 224, "projection": 32}"#;
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_unitedvln"))
+        .args([
+            "embed",
+            "--weights",
+            &format!("{DIR}/model.safetensors"),
+            "--config",
+            cfg,
+            "--raw-npy",
+            npy.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let b: Vec<_> = unitedvln::dataset::open_part(&out, unitedvln::dataset::spec("embeddings").unwrap(), 16)
+        .unwrap()
+        .map(|b| b.unwrap())
+        .collect();
+    let emb = b[0].column_by_name("image_embeds").unwrap().as_any().downcast_ref::<FixedSizeListArray>().unwrap();
+    let got = emb.values().as_any().downcast_ref::<Float32Array>().unwrap().values().to_vec();
+    // transformers' image_embeds, normalised.
+    let gold = f32s(&format!("{DIR}/outputs.bin"));
+    let want = &gold[gold.len() - 64..];
+    for (g, w) in got.chunks(32).zip(want.chunks(32)) {
+        let n = w.iter().map(|v| v * v).sum::<f32>().sqrt();
+        let w: Vec<f32> = w.iter().map(|v| v / n).collect();
+        assert!(max_abs(g, &w) < 1e-4);
+    }
+    assert_eq!(b[0].column_by_name("patch_grid").unwrap().null_count(), 2);
+}
