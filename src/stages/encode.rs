@@ -54,6 +54,25 @@ impl EncoderSettings {
         }
     }
 
+    /// The settings and the resolved weights (path and sha256, or the seed), as hashed into
+    /// the manifest of every stage that encodes.
+    pub fn manifest_config(&self) -> serde_json::Value {
+        let weights = self
+            .resolved_weights()
+            .and_then(|w| w.describe())
+            .unwrap_or_else(|e| serde_json::json!({ "error": e.to_string() }));
+        serde_json::json!({ "encoder": self, "weights": weights })
+    }
+
+    /// Loads the encoder, warning when its weights are random.
+    pub fn load(&self, stage: &str) -> Result<ClipVision> {
+        let weights = self.resolved_weights()?;
+        if let Weights::Random(seed) = weights {
+            tracing::warn!("{stage}: random encoder weights (seed {seed}): features are meaningless; set encoder.weights or UNITEDVLN_CLIP_WEIGHTS to a model.safetensors");
+        }
+        ClipVision::load(&weights, &self.model)
+    }
+
     pub fn feature_size(&self) -> usize {
         match self.patch_features {
             PatchFeatures::Hidden => self.model.hidden,
@@ -134,22 +153,15 @@ impl Stage for EncodeStage {
         "feature_cloud"
     }
     fn config(&self, cfg: &PipelineConfig) -> serde_json::Value {
-        let weights = cfg
-            .encoder
-            .resolved_weights()
-            .and_then(|w| w.describe())
-            .unwrap_or_else(|e| serde_json::json!({ "error": e.to_string() }));
-        serde_json::json!({ "encoder": cfg.encoder, "weights": weights, "max_depth": cfg.camera.max_depth })
+        let mut v = cfg.encoder.manifest_config();
+        v["max_depth"] = serde_json::json!(cfg.camera.max_depth);
+        v
     }
 
     fn run_shard(&self, ctx: &ShardContext) -> Result<ShardOutput> {
         let cfg = ctx.config;
         let set = &cfg.encoder;
-        let weights = set.resolved_weights()?;
-        if let Weights::Random(seed) = weights {
-            tracing::warn!("encoder: random weights (seed {seed}): features are meaningless; set encoder.weights or UNITEDVLN_CLIP_WEIGHTS to a model.safetensors");
-        }
-        let enc = ClipVision::load(&weights, &set.model)?;
+        let enc = set.load("encode")?;
         let input = ctx.input(0);
         let size = set.feature_size();
         let spec = dataset::spec("feature_cloud")?;

@@ -13,7 +13,6 @@ use crate::dataset::arrays::{list, spec_type};
 use crate::dataset::{self, column, open_part, PartWriter};
 use crate::encoder::clip::l2_normalise;
 use crate::encoder::preprocess::clip_preprocess;
-use crate::encoder::{ClipVision, Weights};
 use crate::pipeline::{PipelineConfig, ShardContext, ShardOutput, Stage, StageName};
 use crate::progress::Progress;
 
@@ -30,21 +29,12 @@ impl Stage for TargetsStage {
         "clip_targets"
     }
     fn config(&self, cfg: &PipelineConfig) -> serde_json::Value {
-        let weights = cfg
-            .encoder
-            .resolved_weights()
-            .and_then(|w| w.describe())
-            .unwrap_or_else(|e| serde_json::json!({ "error": e.to_string() }));
-        serde_json::json!({ "encoder": cfg.encoder, "weights": weights })
+        cfg.encoder.manifest_config()
     }
 
     fn run_shard(&self, ctx: &ShardContext) -> Result<ShardOutput> {
         let set = &ctx.config.encoder;
-        let weights = set.resolved_weights()?;
-        if let Weights::Random(seed) = weights {
-            tracing::warn!("targets: random encoder weights (seed {seed}): embeddings are meaningless");
-        }
-        let enc = ClipVision::load(&weights, &set.model)?;
+        let enc = set.load("targets")?;
         let input = ctx.input(0);
         let size = set.model.projection;
         let spec = dataset::spec("clip_targets")?;
