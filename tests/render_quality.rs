@@ -9,6 +9,15 @@ use unitedvln::dataset::{open_part, spec};
 use unitedvln::metrics::psnr;
 use unitedvln::render::splat::{files, render_view, SplatCamera, SplatSettings};
 
+/// Every view of a trajectories part.
+fn read_views(traj: &std::path::Path) -> Vec<unitedvln::dataset::trajectories::ViewRow> {
+    let mut rows = Vec::new();
+    for b in open_part(traj, spec("trajectories").unwrap(), 4096).unwrap() {
+        rows.extend(decode_views(&b.unwrap(), traj, 0).unwrap());
+    }
+    rows
+}
+
 fn run_tiny(dir: &std::path::Path) -> std::path::PathBuf {
     let p = common::write_pipeline(dir, "tiny.toml", common::TINY);
     let out = dir.join("out");
@@ -33,10 +42,7 @@ fn rendering_at_a_recorded_pose_reproduces_the_view() {
     let out = run_tiny(dir.path());
     let traj = out.join("trajectories/part-00000-of-00001.parquet");
     let gauss = out.join("gaussians/part-00000-of-00001.parquet");
-    let mut rows = Vec::new();
-    for b in open_part(&traj, spec("trajectories").unwrap(), 4096).unwrap() {
-        rows.extend(decode_views(&b.unwrap(), &traj, 0).unwrap());
-    }
+    let rows = read_views(&traj);
     let settings = SplatSettings::default();
     let (mut right, mut wrong) = (Vec::new(), Vec::new());
     for step in [0u32, 2, 5] {
@@ -119,10 +125,7 @@ fn splat_cli_renders_given_cameras() {
     let out = run_tiny(dir.path());
     let gauss = out.join("gaussians/part-00000-of-00001.parquet");
     let traj = out.join("trajectories/part-00000-of-00001.parquet");
-    let mut rows = Vec::new();
-    for b in open_part(&traj, spec("trajectories").unwrap(), 4096).unwrap() {
-        rows.extend(decode_views(&b.unwrap(), &traj, 0).unwrap());
-    }
+    let rows = read_views(&traj);
     let v = rows.iter().find(|r| r.step == 1 && r.view == 3).unwrap();
     let m: Vec<f64> = v.pose.to_row_major().iter().map(|&x| x as f64).collect();
     let cams = serde_json::json!({

@@ -5,14 +5,13 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::{anyhow, bail, Context, Result};
-use arrow::array::{ArrayRef, FixedSizeListArray, Float32Array, RecordBatch, StringArray, UInt32Array};
-use arrow::datatypes::{DataType, Field};
+use arrow::array::{ArrayRef, Float32Array, RecordBatch, StringArray, UInt32Array};
 use candle_core::Tensor;
 
 use super::clip::l2_normalise;
 use super::preprocess::clip_preprocess;
 use super::{ClipVision, PatchFeatures};
-use crate::dataset::arrays::{list, spec_type};
+use crate::dataset::arrays::{fixed_size_list, list, spec_type};
 use crate::dataset::{self, PartWriter};
 
 /// Decodes an 8-bit RGB or RGBA PNG to RGB.
@@ -72,7 +71,6 @@ pub fn embed_batch(
     let (pe, hd) = (enc.config.projection, enc.config.hidden);
     let mut writer =
         PartWriter::create_sized(out, spec, &[("image_embeds", pe as i32), ("pooled", hd as i32)], 1 << 12)?;
-    let item = || Arc::new(Field::new("item", DataType::Float32, false));
     let grid: ArrayRef = match patch_grid {
         Some(kind) => {
             let g: Vec<f32> = enc.patch_grid(&o, kind)?.flatten_all()?.to_vec1()?;
@@ -84,8 +82,11 @@ pub fn embed_batch(
     let columns: Vec<ArrayRef> = vec![
         Arc::new(UInt32Array::from_iter_values(0..n as u32)),
         Arc::new(StringArray::from_iter_values(names.iter())),
-        Arc::new(FixedSizeListArray::try_new(item(), pe as i32, Arc::new(Float32Array::from(emb)), None)?),
-        Arc::new(FixedSizeListArray::try_new(item(), hd as i32, Arc::new(Float32Array::from(pooled)), None)?),
+        fixed_size_list(
+            writer.schema().field_with_name("image_embeds")?.data_type(),
+            Arc::new(Float32Array::from(emb)),
+        )?,
+        fixed_size_list(writer.schema().field_with_name("pooled")?.data_type(), Arc::new(Float32Array::from(pooled)))?,
         grid,
     ];
     writer.write(&RecordBatch::try_new(writer.schema(), columns)?)?;

@@ -95,15 +95,7 @@ pub fn step_headings(start_heading: f64, waypoints: &[[f64; 3]]) -> Vec<f64> {
 fn resample(path: &[(f64, f64)], params: &EpisodeParams) -> Option<Vec<(f64, f64)>> {
     let mut spacing = params.max_spacing.min(2.0);
     loop {
-        let mut pts = vec![path[0]];
-        for w in path.windows(2) {
-            let len = ((w[1].0 - w[0].0).powi(2) + (w[1].1 - w[0].1).powi(2)).sqrt();
-            let n = (len / spacing).ceil().max(1.0) as usize;
-            for k in 1..=n {
-                let t = k as f64 / n as f64;
-                pts.push((w[0].0 + t * (w[1].0 - w[0].0), w[0].1 + t * (w[1].1 - w[0].1)));
-            }
-        }
+        let pts = sample_polyline(path, spacing);
         if pts.len() <= params.max_steps as usize {
             let ok = pts.windows(2).all(|w| {
                 let d = ((w[1].0 - w[0].0).powi(2) + (w[1].1 - w[0].1).powi(2)).sqrt();

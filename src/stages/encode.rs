@@ -5,10 +5,10 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use anyhow::{bail, Result};
-use arrow::array::{ArrayRef, FixedSizeListArray, Float32Array, RecordBatch, StringArray, UInt32Array};
-use arrow::datatypes::{DataType, Field};
+use arrow::array::{ArrayRef, Float32Array, RecordBatch, StringArray, UInt32Array};
 use serde::{Deserialize, Serialize};
 
+use crate::dataset::arrays::fixed_size_list;
 use crate::dataset::trajectories::{decode_views, ViewRow};
 use crate::dataset::{self, open_part, PartWriter};
 use crate::encoder::preprocess::{clip_preprocess, short_side_size};
@@ -193,7 +193,7 @@ impl Stage for EncodeStage {
                 }
             }
             patches += cols.rows() as u64;
-            writer.write(&cols.finish(writer.schema(), size)?)?;
+            writer.write(&cols.finish(writer.schema())?)?;
             row += views.len();
             progress.inc(views.len() as u64);
         }
@@ -243,12 +243,12 @@ impl Columns {
         self.feature.extend_from_slice(f);
     }
 
-    fn finish(self, schema: arrow::datatypes::SchemaRef, size: usize) -> Result<RecordBatch> {
+    fn finish(self, schema: arrow::datatypes::SchemaRef) -> Result<RecordBatch> {
         let f = |v: Vec<f32>| -> ArrayRef { Arc::new(Float32Array::from(v)) };
         let u = |v: Vec<u32>| -> ArrayRef { Arc::new(UInt32Array::from(v)) };
         let [x, y, z] = self.xyz;
-        let item = Arc::new(Field::new("item", DataType::Float32, false));
-        let feature = FixedSizeListArray::try_new(item, size as i32, Arc::new(Float32Array::from(self.feature)), None)?;
+        // The writer's schema carries the configured feature width.
+        let feature = fixed_size_list(schema.field_with_name("feature")?.data_type(), f(self.feature))?;
         let columns: Vec<ArrayRef> = vec![
             Arc::new(StringArray::from_iter_values(self.ids.iter())),
             u(self.steps),
@@ -261,7 +261,7 @@ impl Columns {
             f(self.depth),
             f(self.theta),
             f(self.scale),
-            Arc::new(feature),
+            feature,
         ];
         Ok(RecordBatch::try_new(schema, columns)?)
     }

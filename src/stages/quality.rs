@@ -5,7 +5,8 @@ use std::path::Path;
 use std::sync::Arc;
 
 use anyhow::{bail, Result};
-use arrow::array::{Array, ArrayRef, Float32Array, ListArray, RecordBatch, UInt32Array, UInt8Array};
+use arrow::array::{Array, ArrayRef, Float32Array, ListArray, PrimitiveArray, RecordBatch, UInt32Array};
+use arrow::datatypes::{ArrowPrimitiveType, Float32Type, UInt8Type};
 use rayon::prelude::*;
 
 use crate::dataset::{self, column, open_part, PartWriter};
@@ -52,20 +53,17 @@ pub fn score(
     }
 }
 
-/// Row `r` of a List<Float32> column, checked against its expected length.
-fn f32_row(l: &ListArray, r: usize, name: &str, file: &Path, row: usize, want: usize) -> Result<Vec<f32>> {
+/// Row `r` of a list column of primitive `T`, checked against its expected length.
+fn list_row<T: ArrowPrimitiveType>(
+    l: &ListArray,
+    r: usize,
+    name: &str,
+    file: &Path,
+    row: usize,
+    want: usize,
+) -> Result<Vec<T::Native>> {
     let v = l.value(r);
-    let a = v.as_any().downcast_ref::<Float32Array>().expect("schema checked");
-    if a.len() != want {
-        bail!("{}: row {row}: column '{name}' has {} values, width x height says {want}", file.display(), a.len());
-    }
-    Ok(a.values().to_vec())
-}
-
-/// Row `r` of a List<UInt8> column, checked against its expected length.
-fn u8_row(l: &ListArray, r: usize, name: &str, file: &Path, row: usize, want: usize) -> Result<Vec<u8>> {
-    let v = l.value(r);
-    let a = v.as_any().downcast_ref::<UInt8Array>().expect("schema checked");
+    let a = v.as_any().downcast_ref::<PrimitiveArray<T>>().expect("schema checked");
     if a.len() != want {
         bail!("{}: row {row}: column '{name}' has {} values, width x height says {want}", file.display(), a.len());
     }
@@ -109,11 +107,11 @@ impl Stage for QualityStage {
                 .map(|r| {
                     let (ww, hh) = (w.value(r) as usize, h.value(r) as usize);
                     let at = row + r;
-                    let c = f32_row(rgb, r, "rgb", input, at, ww * hh * 3)?;
-                    let a = f32_row(alpha, r, "alpha", input, at, ww * hh)?;
-                    let d = f32_row(depth, r, "depth", input, at, ww * hh)?;
-                    let g = u8_row(gt_rgb, r, "gt_rgb", input, at, ww * hh * 3)?;
-                    let gd = f32_row(gt_depth, r, "gt_depth", input, at, ww * hh)?;
+                    let c = list_row::<Float32Type>(rgb, r, "rgb", input, at, ww * hh * 3)?;
+                    let a = list_row::<Float32Type>(alpha, r, "alpha", input, at, ww * hh)?;
+                    let d = list_row::<Float32Type>(depth, r, "depth", input, at, ww * hh)?;
+                    let g = list_row::<UInt8Type>(gt_rgb, r, "gt_rgb", input, at, ww * hh * 3)?;
+                    let gd = list_row::<Float32Type>(gt_depth, r, "gt_depth", input, at, ww * hh)?;
                     Ok(score(&c, &a, &d, &g, &gd, ww, hh))
                 })
                 .collect();

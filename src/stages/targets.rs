@@ -4,12 +4,9 @@
 use std::sync::Arc;
 
 use anyhow::Result;
-use arrow::array::{
-    Array, ArrayRef, FixedSizeListArray, Float32Array, ListArray, RecordBatch, UInt32Array, UInt8Array,
-};
-use arrow::datatypes::{DataType, Field};
+use arrow::array::{Array, ArrayRef, Float32Array, ListArray, RecordBatch, UInt32Array, UInt8Array};
 
-use crate::dataset::arrays::{list, spec_type};
+use crate::dataset::arrays::{fixed_size_list, list, spec_type};
 use crate::dataset::{self, column, open_part, PartWriter};
 use crate::encoder::clip::l2_normalise;
 use crate::encoder::preprocess::clip_preprocess;
@@ -77,8 +74,9 @@ impl Stage for TargetsStage {
                     .ok_or_else(|| anyhow::anyhow!("{}: missing column '{name}'", input.display()))?
                     .clone())
             };
-            let item = Arc::new(Field::new("item", DataType::Float32, false));
-            let embedding = FixedSizeListArray::try_new(item, size as i32, Arc::new(Float32Array::from(emb)), None)?;
+            let schema = writer.schema();
+            let embedding =
+                fixed_size_list(schema.field_with_name("embedding")?.data_type(), Arc::new(Float32Array::from(emb)))?;
             let grid_col: ArrayRef = match grid {
                 Some(g) => {
                     let per = g.len() / n.max(1);
@@ -93,7 +91,7 @@ impl Stage for TargetsStage {
                 keep("kind")?,
                 keep("candidate")?,
                 keep("view")?,
-                Arc::new(embedding),
+                embedding,
                 grid_col,
             ];
             writer.write(&RecordBatch::try_new(writer.schema(), columns)?)?;
