@@ -8,6 +8,10 @@
 //! - the naive baseline in the same run: no tiles, every Gaussian splatted over its own
 //!   pixel rectangle in global depth order (views in parallel).
 //!
+//! - the wgpu path on whatever adapter there is (lavapipe here, which measures plumbing;
+//!   a real GPU elsewhere): the 100k panorama with 3 and 32 channels and a batch of 16
+//!   panoramas, next to the CPU path in the same run.
+//!
 //! Results go to BENCHMARKS.md.
 
 use std::time::Instant;
@@ -242,4 +246,71 @@ fn main() {
             }
         }
     }
+
+    gpu_section(&all, &cams, &ep, &rig, &settings);
+}
+
+fn gpu_section(
+    all: &Gaussians,
+    cams: &[SplatCamera],
+    ep: &unitedvln::sim::Episode,
+    rig: &unitedvln::sim::Rig,
+    settings: &SplatSettings,
+) {
+    use unitedvln::render::splat::gpu::{GpuOptions, GpuSplatter};
+    let gpu = match GpuSplatter::open(&GpuOptions::default(), true) {
+        Ok(g) => g,
+        Err(e) => {
+            println!("\nGPU path: not run ({e:#})");
+            return;
+        }
+    };
+    let a = gpu.adapter();
+    println!(
+        "\nGPU adapter: {} ({:?}, {} backend, driver {} {}); largest binding {} MiB",
+        a.name,
+        a.device_type,
+        a.backend,
+        a.driver,
+        a.driver_info,
+        gpu.max_binding_bytes() >> 20
+    );
+    let runs: usize = std::env::var("UNITEDVLN_BENCH_GPU_RUNS").ok().and_then(|v| v.parse().ok()).unwrap_or(5);
+    let n = 100_000.min(all.len());
+    println!(
+        "\n| case ({n} Gaussians, 224², 12 views) | GPU median of {runs} | panoramas/s | CPU median of 3 | CPU / GPU |"
+    );
+    println!("|---|---|---|---|---|");
+    for &ch in &[3usize, 32] {
+        let g = subsample(all, n, ch);
+        gpu.render(&[(&g, cams)], settings).unwrap(); // builds the pipeline, sizes the buffers
+        let t_gpu = time(runs, || gpu.render(&[(&g, cams)], settings).unwrap());
+        let t_cpu = time(3, || splat::render_views(&g, cams, settings));
+        println!(
+            "| 1 panorama, {ch} channels | {t_gpu:.4} s | {:.1} | {t_cpu:.3} s | {:.2}x |",
+            1.0 / t_gpu,
+            t_cpu / t_gpu
+        );
+    }
+    // 16 panoramas at 16 poses along the episode (each its own scene in the batch).
+    let g = subsample(all, n, 3);
+    let poses: Vec<Vec<SplatCamera>> = (0..16)
+        .map(|k| {
+            let t = k % ep.waypoints.len();
+            let heading = ep.headings[t] + 0.1 * k as f64;
+            (0..rig.views)
+                .map(|v| SplatCamera::from_pose(&rig.pose(ep.waypoints[t], heading, v), &rig.intrinsics))
+                .collect()
+        })
+        .collect();
+    let batch: Vec<(&Gaussians, &[SplatCamera])> = poses.iter().map(|c| (&g, &c[..])).collect();
+    gpu.render(&batch, settings).unwrap();
+    let t_gpu = time(runs, || gpu.render(&batch, settings).unwrap());
+    let t_cpu = time(3, || batch.iter().map(|(g, c)| splat::render_views(g, c, settings)).collect::<Vec<_>>());
+    println!(
+        "| batch of 16 panoramas, 3 channels ({} sub-batches) | {t_gpu:.4} s | {:.1} | {t_cpu:.3} s | {:.2}x |",
+        gpu.last_batch_pieces(),
+        16.0 / t_gpu,
+        t_cpu / t_gpu
+    );
 }

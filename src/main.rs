@@ -8,6 +8,7 @@ use clap::{Args, Parser, Subcommand};
 
 use unitedvln::dataset;
 use unitedvln::pipeline::{self, PipelineConfig, RunOptions, StageName};
+use unitedvln::render::splat::DeviceChoice;
 
 #[derive(Parser)]
 #[command(name = "unitedvln", version, about = "Data pipeline for UnitedVLN-style VLN-CE agents")]
@@ -32,6 +33,9 @@ struct RunArgs {
     /// Worker threads (overrides pipeline.threads; 0 = all cores).
     #[arg(long)]
     threads: Option<usize>,
+    /// Splatting device for the render stage (overrides render.device).
+    #[arg(long, value_enum)]
+    device: Option<DeviceChoice>,
 }
 
 #[derive(Subcommand)]
@@ -73,6 +77,9 @@ enum Command {
         /// Background colour as r,g,b in [0, 1].
         #[arg(long, default_value = "0,0,0")]
         background: String,
+        /// auto: a hardware GPU when there is one, else the CPU; gpu: any wgpu adapter.
+        #[arg(long, value_enum, default_value = "auto")]
+        device: DeviceChoice,
     },
     /// CLIP embeddings of PNG images (or a normalised NCHW .npy batch) → an embeddings Parquet.
     Embed {
@@ -151,6 +158,9 @@ fn run(args: &RunArgs, only: Option<StageName>) -> Result<()> {
     if let Some(t) = args.threads {
         cfg.pipeline.threads = t as i64;
     }
+    if let Some(d) = args.device {
+        cfg.render.device = d;
+    }
     if cfg.pipeline.threads > 0 {
         rayon::ThreadPoolBuilder::new()
             .num_threads(cfg.pipeline.threads as usize)
@@ -203,8 +213,9 @@ fn splat(
     step: Option<u32>,
     alpha_max: f32,
     background: &str,
+    device: DeviceChoice,
 ) -> Result<()> {
-    use unitedvln::render::splat::{self, files, SplatSettings};
+    use unitedvln::render::splat::{files, gpu::GpuOptions, SplatSettings, Splatter};
     let background: Vec<f32> = background
         .split(',')
         .map(|v| v.trim().parse::<f32>().map_err(|_| anyhow::anyhow!("--background: '{v}' is not a number")))
@@ -215,8 +226,9 @@ fn splat(
     let g = files::load_gaussians(gaussians, episode, step)?;
     let cams = files::load_cameras(cameras)?;
     let settings = SplatSettings { alpha_max, background, ..SplatSettings::default() };
+    let splatter = Splatter::select(device, &GpuOptions::default())?;
     let t = std::time::Instant::now();
-    let images = splat::render_views(&g, &cams, &settings);
+    let images = splatter.render_views(&g, &cams, &settings)?;
     tracing::info!(
         "rendered {} views of {} Gaussians in {:.1} ms",
         images.len(),
@@ -298,8 +310,8 @@ fn main() -> ExitCode {
             SchemaAction::Show { dataset: d } => dataset::spec(d).map(|s| print!("{}", s.source)),
             SchemaAction::Validate { paths, dataset: d } => validate(paths, d.as_deref()),
         },
-        Command::Splat { gaussians, cameras, out, episode, step, alpha_max, background } => {
-            splat(gaussians, cameras, out, episode.as_deref(), *step, *alpha_max, background)
+        Command::Splat { gaussians, cameras, out, episode, step, alpha_max, background, device } => {
+            splat(gaussians, cameras, out, episode.as_deref(), *step, *alpha_max, background, *device)
         }
         Command::Embed { weights, config, images, raw_npy, patch_grid, out } => {
             embed(weights, config.as_deref(), images, raw_npy.as_deref(), patch_grid.as_deref(), out)

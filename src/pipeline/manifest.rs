@@ -24,6 +24,8 @@ pub struct PartEntry {
     /// Stage-specific counts (e.g. invalid depth pixels skipped).
     #[serde(default)]
     pub stats: BTreeMap<String, u64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub device: Option<serde_json::Value>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -31,6 +31,9 @@ pub struct ShardContext<'a> {
 pub struct ShardOutput {
     pub info: PartInfo,
     pub stats: BTreeMap<String, u64>,
+    /// The device that computed the part, where that can change low bits (render: CPU or
+    /// which GPU adapter).
+    pub device: Option<serde_json::Value>,
 }
 
 impl ShardContext<'_> {
@@ -188,6 +191,7 @@ pub fn run_stage(stage: &dyn Stage, cfg: &PipelineConfig, root: &Path, opts: &Ru
             input_fingerprint: fingerprint,
             info: out.info,
             stats: out.stats,
+            device: out.device,
         };
         record_part(&out_dir, &template, part_name(shard, shards), entry)?;
         outcomes.push(PartOutcome::Written);

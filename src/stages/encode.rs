@@ -205,7 +205,7 @@ impl Stage for EncodeStage {
             ("patches_without_depth".to_string(), skipped),
         ]
         .into();
-        Ok(ShardOutput { info, stats })
+        Ok(ShardOutput { info, stats, device: None })
     }
 }
 

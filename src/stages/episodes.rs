@@ -85,7 +85,7 @@ impl Stage for EpisodesStage {
         let batch = episodes_batch(&mine, cfg, writer.schema())?;
         writer.write(&batch)?;
         let info = writer.finish()?;
-        Ok(ShardOutput { info, stats: [("episodes".to_string(), mine.len() as u64)].into() })
+        Ok(ShardOutput { info, stats: [("episodes".to_string(), mine.len() as u64)].into(), device: None })
     }
 }
 

@@ -130,7 +130,7 @@ impl Stage for GaussiansStage {
         })?;
         progress.finish();
         let info = writer.finish()?;
-        Ok(ShardOutput { info, stats: [("steps".to_string(), steps)].into() })
+        Ok(ShardOutput { info, stats: [("steps".to_string(), steps)].into(), device: None })
     }
 }
 

@@ -184,7 +184,7 @@ impl Stage for ProjectStage {
             ("points_before_voxel".to_string(), raw_points),
         ]
         .into();
-        Ok(ShardOutput { info, stats })
+        Ok(ShardOutput { info, stats, device: None })
     }
 }
 

@@ -21,7 +21,8 @@ use crate::dataset::{self, PartWriter};
 use crate::geometry::{Intrinsics, Pose};
 use crate::pipeline::{PipelineConfig, ShardContext, ShardOutput, Stage, StageName};
 use crate::progress::Progress;
-use crate::render::splat::{render_views, SplatCamera, SplatImage, SplatSettings};
+use crate::render::splat::gpu::GpuOptions;
+use crate::render::splat::{DeviceChoice, SplatCamera, SplatImage, SplatSettings, Splatter};
 use crate::sim::{render_view, House};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -45,11 +46,21 @@ pub struct RenderConfig {
     pub alpha_max: f32,
     /// Record wall time per view in `render_ms` (makes outputs differ between runs).
     pub timing: bool,
+    /// auto (a hardware GPU when there is one, else the CPU), cpu or gpu (any wgpu
+    /// adapter, software included). GPU and CPU agree to 1e-5, not bit for bit.
+    pub device: DeviceChoice,
 }
 
 impl Default for RenderConfig {
     fn default() -> Self {
-        RenderConfig { views: TargetViews::Panorama, random_targets: 0, seed: 0, alpha_max: 0.999, timing: false }
+        RenderConfig {
+            views: TargetViews::Panorama,
+            random_targets: 0,
+            seed: 0,
+            alpha_max: 0.999,
+            timing: false,
+            device: DeviceChoice::Auto,
+        }
     }
 }
 
@@ -126,6 +137,7 @@ impl Stage for RenderStage {
         let contexts: BTreeMap<(String, u32), StepContext> =
             read_step_context(traj_path)?.into_iter().map(|s| ((s.episode_id.clone(), s.step), s)).collect();
         let settings = SplatSettings { alpha_max: cfg.render.alpha_max, ..SplatSettings::default() };
+        let splatter = Splatter::select(cfg.render.device, &GpuOptions::default())?;
         let spec = dataset::spec("renders")?;
         let mut writer = PartWriter::create(&ctx.output, spec, 64)?;
         let mut houses: BTreeMap<u32, House> = BTreeMap::new();
@@ -153,13 +165,16 @@ impl Stage for RenderStage {
                 contexts.range((id.to_string(), 0)..=(id.to_string(), step)).map(|(_, s)| s.agent_position).collect();
             let intr = sc.views[0].2;
             let mut rows = RowBuilder::default();
-            for (t, target) in targets(cfg, sc, &visited).iter().enumerate() {
-                let cams: Vec<SplatCamera> =
-                    target.views.iter().map(|(_, p)| SplatCamera::from_pose(p, &intr)).collect();
-                let started = Instant::now();
-                let images = render_views(&g, &cams, &settings);
-                let ms = started.elapsed().as_secs_f64() * 1e3 / cams.len() as f64;
-                for ((view, pose), img) in target.views.iter().zip(&images) {
+            let targets = targets(cfg, sc, &visited);
+            // All views of the step in one batch (one GPU submission).
+            let cams: Vec<SplatCamera> =
+                targets.iter().flat_map(|t| t.views.iter().map(|(_, p)| SplatCamera::from_pose(p, &intr))).collect();
+            let started = Instant::now();
+            let mut images = splatter.render_views(&g, &cams, &settings)?.into_iter();
+            let ms = started.elapsed().as_secs_f64() * 1e3 / cams.len().max(1) as f64;
+            for (t, target) in targets.iter().enumerate() {
+                for (view, pose) in &target.views {
+                    let img = images.next().expect("one image per camera");
                     let gt = render_view(&house.scene, pose, &intr, cfg.camera.max_depth);
                     rows.push(
                         sc,
@@ -168,7 +183,7 @@ impl Stage for RenderStage {
                         *view,
                         pose,
                         &intr,
-                        img,
+                        &img,
                         gt,
                         g.len() as u32,
                         cfg.render.timing.then_some(ms as f32),
@@ -184,7 +199,7 @@ impl Stage for RenderStage {
         })?;
         progress.finish();
         let info = writer.finish()?;
-        Ok(ShardOutput { info, stats: [("views".to_string(), views_done)].into() })
+        Ok(ShardOutput { info, stats: [("views".to_string(), views_done)].into(), device: Some(splatter.describe()) })
     }
 }
 

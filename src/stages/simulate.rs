@@ -117,7 +117,7 @@ impl Stage for SimulateStage {
         progress.finish();
         let info = writer.finish()?;
         let stats = [("episodes".to_string(), episodes.len() as u64), ("steps".to_string(), total_steps as u64)].into();
-        Ok(ShardOutput { info, stats })
+        Ok(ShardOutput { info, stats, device: None })
     }
 }
 

@@ -124,7 +124,7 @@ impl Stage for StqStage {
         }
         progress.finish();
         let info = writer.finish()?;
-        Ok(ShardOutput { info, stats })
+        Ok(ShardOutput { info, stats, device: None })
     }
 }
 

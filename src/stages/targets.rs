@@ -100,6 +100,6 @@ impl Stage for TargetsStage {
         }
         progress.finish();
         let info = writer.finish()?;
-        Ok(ShardOutput { info, stats: [("views".to_string(), row as u64)].into() })
+        Ok(ShardOutput { info, stats: [("views".to_string(), row as u64)].into(), device: None })
     }
 }

@@ -1,6 +1,8 @@
 #![allow(dead_code)]
 //! Helpers shared by the integration tests.
 
+pub mod gsplat_case;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -15,7 +17,27 @@ pub fn write_pipeline(dir: &Path, name: &str, toml: &str) -> PathBuf {
 
 /// Runs the binary with arguments; returns its output.
 pub fn unitedvln(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_unitedvln")).args(args).env("RUST_LOG", "info").output().expect("binary runs")
+    unitedvln_env(args, &[])
+}
+
+/// Runs the binary with arguments and extra environment variables.
+pub fn unitedvln_env(args: &[&str], env: &[(&str, &str)]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_unitedvln"))
+        .args(args)
+        .env("RUST_LOG", "info")
+        .envs(env.iter().copied())
+        .output()
+        .expect("binary runs")
+}
+
+/// The GPU tests run on whatever wgpu adapter there is (lavapipe in CI: .ci/run installs
+/// it). They fail without one, unless UNITEDVLN_SKIP_GPU_TESTS=1 says to skip them.
+pub fn skip_gpu_tests() -> bool {
+    let skip = std::env::var("UNITEDVLN_SKIP_GPU_TESTS").is_ok_and(|v| v == "1");
+    if skip {
+        eprintln!("UNITEDVLN_SKIP_GPU_TESTS=1: GPU test skipped");
+    }
+    skip
 }
 
 pub fn ok(out: &Output) -> String {

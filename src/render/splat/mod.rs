@@ -8,7 +8,11 @@
 
 use rayon::prelude::*;
 
+pub mod backend;
 pub mod files;
+pub mod gpu;
+
+pub use backend::{DeviceChoice, Splatter};
 
 /// Alpha below which a Gaussian is skipped at a pixel, and opacity below which it is
 /// dropped (gsplat's ALPHA_THRESHOLD).

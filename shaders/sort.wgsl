@@ -1,0 +1,143 @@
+// Stable least-significant-digit radix sort of (key, value) u32 pairs, 8 bits per pass,
+// with no subgroup operations (lavapipe reports subgroups of 8, NVIDIA 32; neither is
+// assumed). Per pass: sort_histogram counts the digits of each block of SORT_BLOCK keys
+// (digit-major table), the driver's exclusive scan turns the table into each block's
+// first output position per digit, and sort_scatter moves each block's keys there in
+// rounds of 256, ranking them stably by a local split sort in workgroup memory.
+
+const SORT_ROUNDS: u32 = 8u;
+const SORT_BLOCK: u32 = 2048u; // WORKGROUP * SORT_ROUNDS
+const RADIX: u32 = 256u;
+// Digit of a key past the end: sorts after every real digit and is never written.
+const INVALID_DIGIT: u32 = 256u;
+
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read> keys_in: array<u32>;
+@group(0) @binding(2) var<storage, read> values_in: array<u32>;
+@group(0) @binding(3) var<storage, read_write> block_table: array<u32>;
+@group(0) @binding(4) var<storage, read_write> keys_out: array<u32>;
+@group(0) @binding(5) var<storage, read_write> values_out: array<u32>;
+
+var<workgroup> histogram: array<atomic<u32>, 256>;
+var<workgroup> scan_temp: array<u32, 256>;
+var<workgroup> local_keys: array<u32, 256>;
+var<workgroup> local_values: array<u32, 256>;
+var<workgroup> local_digits: array<u32, 256>;
+var<workgroup> digit_start: array<u32, 256>;
+var<workgroup> running: array<u32, 256>;
+
+fn digit_of(key: u32) -> u32 {
+    return (key >> params.shift) & (RADIX - 1u);
+}
+
+@compute @workgroup_size(256)
+fn sort_histogram(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
+    let b = linear_group(wg, params);
+    if (b >= params.blocks) {
+        return;
+    }
+    atomicStore(&histogram[li], 0u);
+    workgroupBarrier();
+    for (var r = 0u; r < SORT_ROUNDS; r++) {
+        let i = b * SORT_BLOCK + r * WORKGROUP + li;
+        if (i < params.n) {
+            atomicAdd(&histogram[digit_of(keys_in[i])], 1u);
+        }
+    }
+    workgroupBarrier();
+    block_table[li * params.blocks + b] = atomicLoad(&histogram[li]);
+}
+
+// Exclusive scan of one value per thread over the workgroup: (prefix, total).
+fn workgroup_exclusive_scan(li: u32, x: u32) -> vec2<u32> {
+    scan_temp[li] = x;
+    workgroupBarrier();
+    for (var d = 1u; d < WORKGROUP; d = d << 1u) {
+        var add = 0u;
+        if (li >= d) {
+            add = scan_temp[li - d];
+        }
+        workgroupBarrier();
+        scan_temp[li] += add;
+        workgroupBarrier();
+    }
+    let result = vec2<u32>(scan_temp[li] - x, scan_temp[WORKGROUP - 1u]);
+    workgroupBarrier();
+    return result;
+}
+
+@compute @workgroup_size(256)
+fn sort_scatter(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
+    let b = linear_group(wg, params);
+    if (b >= params.blocks) {
+        return;
+    }
+    // block_table holds the scanned table: this block's first output position per digit.
+    running[li] = block_table[li * params.blocks + b];
+    workgroupBarrier();
+    for (var r = 0u; r < SORT_ROUNDS; r++) {
+        let first = b * SORT_BLOCK + r * WORKGROUP;
+        if (first >= params.n) {
+            break;
+        }
+        let i = first + li;
+        var key = 0u;
+        var value = 0u;
+        var digit = INVALID_DIGIT;
+        if (i < params.n) {
+            key = keys_in[i];
+            value = values_in[i];
+            digit = digit_of(key);
+        }
+        // Stable split sort of the round on the 9-bit digit (bit 8 = past the end).
+        for (var bit = 0u; bit < 9u; bit++) {
+            let one = (digit >> bit) & 1u;
+            let zeros = workgroup_exclusive_scan(li, 1u - one);
+            var pos = zeros.x;
+            if (one == 1u) {
+                pos = zeros.y + (li - zeros.x);
+            }
+            local_keys[pos] = key;
+            local_values[pos] = value;
+            local_digits[pos] = digit;
+            workgroupBarrier();
+            key = local_keys[li];
+            value = local_values[li];
+            digit = local_digits[li];
+            workgroupBarrier();
+        }
+        // Thread li now holds the round's li-th element in digit order.
+        let run_start = li == 0u || local_digits[li - 1u] != digit;
+        if (digit < RADIX && run_start) {
+            digit_start[digit] = li;
+        }
+        workgroupBarrier();
+        if (digit < RADIX) {
+            let dest = running[digit] + (li - digit_start[digit]);
+            keys_out[dest] = key;
+            values_out[dest] = value;
+        }
+        workgroupBarrier();
+        let run_end = li + 1u == WORKGROUP || local_digits[li + 1u] != digit;
+        if (digit < RADIX && run_end) {
+            running[digit] += li + 1u - digit_start[digit];
+        }
+        workgroupBarrier();
+    }
+}
+
+// After sorting by depth: each pair's tile key and slot, in depth order, for the
+// second (stable) sort by tile.
+@group(0) @binding(6) var<storage, read> gather_keys: array<u32>;
+@group(0) @binding(7) var<storage, read> gather_values: array<u32>;
+
+@compute @workgroup_size(256)
+fn sort_gather(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
+    let j = linear_group(wg, params) * WORKGROUP + li;
+    if (j >= params.n) {
+        return;
+    }
+    let k = values_in[j];
+    keys_out[j] = gather_keys[k];
+    values_out[j] = gather_values[k];
+}

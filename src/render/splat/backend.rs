@@ -1,0 +1,101 @@
+//! Which renderer splats: the CPU path of [`super`] or the wgpu path of [`super::gpu`].
+
+use anyhow::Result;
+use serde::{Deserialize, Serialize};
+
+use super::gpu::{GpuOptions, GpuSplatter};
+use super::{render_views, Gaussians, SplatCamera, SplatImage, SplatSettings};
+
+/// `--device` / `render.device`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum DeviceChoice {
+    /// A hardware GPU adapter when there is one, the CPU renderer otherwise (software
+    /// Vulkan such as lavapipe is slower than the CPU renderer and is not chosen).
+    #[default]
+    Auto,
+    Cpu,
+    /// Any wgpu adapter, software ones included; an error when there is none.
+    Gpu,
+}
+
+pub enum Splatter {
+    Cpu,
+    Gpu(Box<GpuSplatter>),
+}
+
+impl Splatter {
+    pub fn select(choice: DeviceChoice, options: &GpuOptions) -> Result<Splatter> {
+        Ok(match choice {
+            DeviceChoice::Cpu => Splatter::Cpu,
+            DeviceChoice::Gpu => {
+                let g = GpuSplatter::open(options, true)?;
+                tracing::info!(
+                    "splatting on GPU adapter {} ({}, {})",
+                    g.adapter().name,
+                    g.adapter().backend,
+                    g.adapter().driver
+                );
+                Splatter::Gpu(Box::new(g))
+            }
+            DeviceChoice::Auto => match GpuSplatter::open(options, false) {
+                Ok(g) => {
+                    tracing::info!(
+                        "splatting on GPU adapter {} ({}, {})",
+                        g.adapter().name,
+                        g.adapter().backend,
+                        g.adapter().driver
+                    );
+                    Splatter::Gpu(Box::new(g))
+                }
+                Err(e) => {
+                    tracing::info!("splatting on the CPU: {e:#}");
+                    Splatter::Cpu
+                }
+            },
+        })
+    }
+
+    /// What rendered, for the manifest: {"device": "cpu"} or the adapter.
+    pub fn describe(&self) -> serde_json::Value {
+        match self {
+            Splatter::Cpu => serde_json::json!({ "device": "cpu" }),
+            Splatter::Gpu(g) => {
+                let a = g.adapter();
+                serde_json::json!({
+                    "device": "gpu",
+                    "adapter": a.name,
+                    "backend": a.backend,
+                    "device_type": a.device_type,
+                    "driver": a.driver,
+                    "driver_info": a.driver_info,
+                })
+            }
+        }
+    }
+
+    pub fn is_gpu(&self) -> bool {
+        matches!(self, Splatter::Gpu(_))
+    }
+
+    /// Every camera of every scene (one GPU submission per chunk; rayon on the CPU).
+    pub fn render(
+        &self,
+        scenes: &[(&Gaussians, &[SplatCamera])],
+        settings: &SplatSettings,
+    ) -> Result<Vec<Vec<SplatImage>>> {
+        match self {
+            Splatter::Cpu => Ok(scenes.iter().map(|(g, cams)| render_views(g, cams, settings)).collect()),
+            Splatter::Gpu(gpu) => gpu.render(scenes, settings),
+        }
+    }
+
+    pub fn render_views(
+        &self,
+        g: &Gaussians,
+        cams: &[SplatCamera],
+        settings: &SplatSettings,
+    ) -> Result<Vec<SplatImage>> {
+        Ok(self.render(&[(g, cams)], settings)?.pop().unwrap_or_default())
+    }
+}
