@@ -205,3 +205,26 @@ fn embed_cli_matches_transformers_on_a_raw_batch() {
     }
     assert_eq!(b[0].column_by_name("patch_grid").unwrap().null_count(), 2);
 }
+
+#[test]
+fn sliced_forward_gives_the_same_bits_with_any_thread_count() {
+    let enc = ClipVision::load(&Weights::Random(5), &tiny()).unwrap();
+    let x = enc.batch(input_batch(5, 224), 5).unwrap();
+    let run = |threads: usize| -> Vec<Vec<f32>> {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        let out = pool.install(|| enc.forward(&x).unwrap());
+        [&out.last_hidden, &out.pooled, &out.image_embeds].map(|t| t.flatten_all().unwrap().to_vec1().unwrap()).into()
+    };
+    let one = run(1);
+    assert_eq!(one, run(2));
+    assert_eq!(one, run(3));
+    // And it is the same model as one forward over the whole batch (up to rounding).
+    let whole = enc.forward_sliced(&x, 0).unwrap();
+    let whole: Vec<Vec<f32>> = [&whole.last_hidden, &whole.pooled, &whole.image_embeds]
+        .map(|t| t.flatten_all().unwrap().to_vec1().unwrap())
+        .into();
+    for (a, b) in one.iter().zip(&whole) {
+        assert!(max_abs(a, b) <= 1e-5, "{}", max_abs(a, b));
+    }
+    assert_eq!(one[0].len(), 5 * 197 * 64);
+}

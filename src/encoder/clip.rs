@@ -214,7 +214,76 @@ impl ClipVision {
     }
 
     /// Runs a normalised (B, 3, image, image) batch.
+    ///
+    /// The batch is cut into slices of [`FORWARD_SLICE`] images, encoded side by side by
+    /// the threads of the current rayon pool, each slice in a single-threaded pool of its
+    /// own. candle's element-wise ops (softmax, GELU, layer norm, copies) run on one thread
+    /// and its matrix products gain little from a second one at these sizes, so slices in
+    /// parallel scale where one big forward does not (BENCHMARKS.md). The slicing does not
+    /// depend on the thread count, so outputs are the same bits with any number of threads.
     pub fn forward(&self, pixels: &Tensor) -> Result<ClipOutput> {
+        self.forward_sliced(pixels, FORWARD_SLICE)
+    }
+
+    /// [`ClipVision::forward`] with slices of `slice` images (0: the whole batch at once).
+    pub fn forward_sliced(&self, pixels: &Tensor, slice: usize) -> Result<ClipOutput> {
+        let n = pixels.dim(0)?;
+        if slice == 0 || n <= slice {
+            return self.forward_whole(pixels);
+        }
+        let slices = n.div_ceil(slice);
+        let threads = rayon::current_num_threads().max(1);
+        let workers = threads.min(slices);
+        let inner = (threads / workers).max(1);
+        let next = std::sync::atomic::AtomicUsize::new(0);
+        let mut parts: Vec<Option<Result<ClipOutput>>> = (0..slices).map(|_| None).collect();
+        let done: Vec<Vec<(usize, Result<ClipOutput>)>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = (0..workers)
+                .map(|_| {
+                    scope.spawn(|| -> Vec<(usize, Result<ClipOutput>)> {
+                        let pool = match rayon::ThreadPoolBuilder::new().num_threads(inner).build() {
+                            Ok(p) => p,
+                            Err(e) => return vec![(usize::MAX, Err(anyhow!("encoder thread pool: {e}")))],
+                        };
+                        let mut mine = Vec::new();
+                        loop {
+                            let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                            if k >= slices {
+                                break;
+                            }
+                            let start = k * slice;
+                            let len = slice.min(n - start);
+                            let out = pool.install(|| {
+                                let x = pixels.narrow(0, start, len)?;
+                                self.forward_whole(&x)
+                            });
+                            mine.push((k, out));
+                        }
+                        mine
+                    })
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().expect("encoder worker panicked")).collect()
+        });
+        for (k, out) in done.into_iter().flatten() {
+            if k == usize::MAX {
+                return Err(out.err().unwrap_or_else(|| anyhow!("encoder worker failed")));
+            }
+            parts[k] = Some(out);
+        }
+        let parts: Vec<ClipOutput> =
+            parts.into_iter().map(|p| p.expect("every slice encoded")).collect::<Result<_>>()?;
+        let cat = |f: fn(&ClipOutput) -> &Tensor| -> Result<Tensor> {
+            Ok(Tensor::cat(&parts.iter().map(f).collect::<Vec<_>>(), 0)?)
+        };
+        Ok(ClipOutput {
+            last_hidden: cat(|o| &o.last_hidden)?,
+            pooled: cat(|o| &o.pooled)?,
+            image_embeds: cat(|o| &o.image_embeds)?,
+        })
+    }
+
+    fn forward_whole(&self, pixels: &Tensor) -> Result<ClipOutput> {
         let states = self.model.output_hidden_states(pixels)?;
         // output_hidden_states: every layer's output, then the pooled class token.
         let pooled = states.last().ok_or_else(|| anyhow!("no outputs"))?.clone();
@@ -241,6 +310,11 @@ impl ClipVision {
         Ok(Tensor::from_vec(pixels, (n, 3, s, s), &self.device)?)
     }
 }
+
+/// Images per slice of [`ClipVision::forward`]: 3 cuts a 12-view panorama into 4 slices
+/// (balanced over 1, 2 or 4 threads) of 591 token rows per matrix product, as fast per
+/// thread as one forward over the whole batch (slices of 2 are 25 % slower: BENCHMARKS.md).
+pub const FORWARD_SLICE: usize = 3;
 
 /// L2-normalises the rows of a (B, C) tensor.
 pub fn l2_normalise(x: &Tensor) -> Result<Tensor> {
