@@ -3,12 +3,13 @@
 // assumed). Per pass: sort_histogram counts the digits of each block of SORT_BLOCK keys
 // (digit-major table), the driver's exclusive scan turns the table into each block's
 // first output position per digit, and sort_scatter moves each block's keys there in
-// rounds of 256, ranking them stably by a local split sort in workgroup memory.
+// rounds of 256, ranking them stably by a local split sort (2 bits per step) in
+// workgroup memory.
 
 const SORT_ROUNDS: u32 = 8u;
 const SORT_BLOCK: u32 = 2048u; // WORKGROUP * SORT_ROUNDS
 const RADIX: u32 = 256u;
-// Digit of a key past the end: sorts after every real digit and is never written.
+// Flag on the digit of a key past the end of the input: never written out.
 const INVALID_DIGIT: u32 = 256u;
 
 @group(0) @binding(0) var<uniform> params: Params;
@@ -83,19 +84,37 @@ fn sort_scatter(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_
         let i = first + li;
         var key = 0u;
         var value = 0u;
-        var digit = INVALID_DIGIT;
+        // Past the end: digit 255 plus the INVALID_DIGIT flag. Such keys sit at the end of
+        // the round already, so a stable sort on the low 8 bits keeps them last.
+        var digit = INVALID_DIGIT | (RADIX - 1u);
         if (i < params.n) {
             key = keys_in[i];
             value = values_in[i];
             digit = digit_of(key);
         }
-        // Stable split sort of the round on the 9-bit digit (bit 8 = past the end).
-        for (var bit = 0u; bit < 9u; bit++) {
-            let one = (digit >> bit) & 1u;
-            let zeros = workgroup_exclusive_scan(li, 1u - one);
-            var pos = zeros.x;
-            if (one == 1u) {
-                pos = zeros.y + (li - zeros.x);
+        // Stable split sort of the round, two bits at a time: one workgroup scan of packed
+        // counters (10 bits each for values 0, 1, 2; value 3's count is what is left) ranks
+        // every key among the keys before it with the same two bits.
+        for (var part = 0u; part < 4u; part++) {
+            let two = (digit >> (2u * part)) & 3u;
+            var packed = 0u;
+            if (two < 3u) {
+                packed = 1u << (10u * two);
+            }
+            let scan = workgroup_exclusive_scan(li, packed);
+            let p0 = scan.x & 1023u;
+            let p1 = (scan.x >> 10u) & 1023u;
+            let p2 = (scan.x >> 20u) & 1023u;
+            let t0 = scan.y & 1023u;
+            let t1 = (scan.y >> 10u) & 1023u;
+            let t2 = (scan.y >> 20u) & 1023u;
+            var pos = t0 + t1 + t2 + (li - p0 - p1 - p2);
+            if (two == 0u) {
+                pos = p0;
+            } else if (two == 1u) {
+                pos = t0 + p1;
+            } else if (two == 2u) {
+                pos = t0 + t1 + p2;
             }
             local_keys[pos] = key;
             local_values[pos] = value;

@@ -332,7 +332,25 @@ impl GpuSplatter {
     }
 
     /// Renders every camera of every scene; images come back in the same nesting.
+    ///
+    /// wgpu errors of the batch (validation, out of memory) are caught by error scopes
+    /// and returned, so a failed submission never passes for an image.
     pub fn render(
+        &self,
+        scenes: &[(&Gaussians, &[SplatCamera])],
+        settings: &SplatSettings,
+    ) -> Result<Vec<Vec<SplatImage>>> {
+        let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let out = self.render_batch(scenes, settings);
+        let errors = [pollster::block_on(validation.pop()), pollster::block_on(oom.pop())];
+        if let Some(e) = errors.into_iter().flatten().next() {
+            bail!("GPU splat on {}: {e}", self.adapter.name);
+        }
+        out
+    }
+
+    fn render_batch(
         &self,
         scenes: &[(&Gaussians, &[SplatCamera])],
         settings: &SplatSettings,
