@@ -32,7 +32,8 @@ fn scan_blocks(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
     if (i < params.n) {
         data[i] = temp[li] - x;
     }
-    if (li == WORKGROUP - 1u) {
+    // A 2D-folded dispatch may have groups past the last block: they write nothing.
+    if (li == WORKGROUP - 1u && b < (params.n + WORKGROUP - 1u) / WORKGROUP) {
         block_sums[b] = temp[li];
     }
 }

@@ -46,7 +46,7 @@ struct Params {
     // Radix sort: bit shift of the digit, number of blocks.
     shift: u32,
     blocks: u32,
-    // Rasterize: channels, and the background for up to 4 of them is read from bg.
+    // Rasterize: channels (the background comes in its own buffer).
     channels: u32,
     alpha_max: f32,
     eps2d: f32,

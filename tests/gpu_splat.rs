@@ -211,10 +211,11 @@ fn a_batch_larger_than_one_binding_renders_identically_to_one_submission() {
     let batch: Vec<(&Gaussians, &[SplatCamera])> = scenes.iter().map(|g| (g, &cams[..])).collect();
     let settings = SplatSettings::default();
     let whole = gpu.render(&batch, &settings).unwrap();
-    // 2500 projected Gaussians take 120 kB; 200 kB bindings hold one view's projections
+    // 2500 projected Gaussians take 120 kB; 200 KiB bindings hold one view's projections
     // and not many of its pairs, so the batch is cut into chunks and sub-batches.
-    let small = GpuSplatter::open(&GpuOptions { max_binding_bytes: Some(200_000) }, true).unwrap();
-    assert_eq!(small.max_binding_bytes(), 200_000);
+    let small =
+        GpuSplatter::open(&GpuOptions { max_binding_bytes: Some(204_800), ..Default::default() }, true).unwrap();
+    assert_eq!(small.max_binding_bytes(), 204_800);
     let split = small.render(&batch, &settings).unwrap();
     assert!(small.last_batch_pieces() > 3, "the small limit must split the batch");
     assert_eq!(whole, split, "splitting changes nothing, bit for bit");
@@ -223,9 +224,20 @@ fn a_batch_larger_than_one_binding_renders_identically_to_one_submission() {
         assert_eq!(gpu.render(&[(g, &cams[..])], &settings).unwrap()[0], whole[k]);
     }
     // A view whose Gaussians alone exceed the binding is refused with a clear error.
-    let tiny = GpuSplatter::open(&GpuOptions { max_binding_bytes: Some(50_000) }, true).unwrap();
+    let tiny = GpuSplatter::open(&GpuOptions { max_binding_bytes: Some(50_000), ..Default::default() }, true).unwrap();
     let err = tiny.render(&batch[..1], &settings).unwrap_err().to_string();
     assert!(err.contains("does not fit a storage binding"), "{err}");
+    // The splatter still works after a refused batch.
+    let small_scene = awkward_scene(300, 3, 8);
+    let cams = cameras(24, 20);
+    let after = tiny.render(&[(&small_scene, &cams[..])], &settings).unwrap();
+    let (flips, total, _) = compare("after an error", &render_views(&small_scene, &cams, &settings), &after[0]);
+    assert!(flips <= (total / 1000).max(4));
+    // A tight total budget cuts the batch into more chunks, with the same bits.
+    let budget =
+        GpuSplatter::open(&GpuOptions { chunk_budget_bytes: Some(1 << 20), ..Default::default() }, true).unwrap();
+    assert_eq!(budget.render(&batch, &settings).unwrap(), whole);
+    assert!(budget.last_batch_pieces() >= 3);
 }
 
 fn rgb_column(part: &std::path::Path) -> Vec<Vec<f32>> {

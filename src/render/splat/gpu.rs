@@ -61,7 +61,13 @@ pub struct GpuOptions {
     /// Caps every storage binding (and so every buffer) at this many bytes, below the
     /// adapter's own limit; tests use it to force splitting.
     pub max_binding_bytes: Option<u64>,
+    /// GPU memory one chunk of a batch may take in all (default [`DEFAULT_CHUNK_BUDGET`]).
+    pub chunk_budget_bytes: Option<u64>,
 }
+
+/// Default GPU memory of one chunk: 3 GiB holds 16 panoramas of 100k Gaussians at 224²
+/// with 3 channels, and fits any card the pipeline targets.
+pub const DEFAULT_CHUNK_BUDGET: u64 = 3 << 30;
 
 #[derive(Copy, Clone, Pod, Zeroable, Default)]
 #[repr(C)]
@@ -117,7 +123,9 @@ impl Pool {
         bytes: u64,
         usage: wgpu::BufferUsages,
     ) -> wgpu::Buffer {
-        // Never bind zero-sized buffers; round up so small growth does not reallocate.
+        // Never bind zero-sized buffers; round up so small growth does not reallocate
+        // (the binding limit is a multiple of 256, so rounding never crosses it). A failed
+        // batch clears the pool, so no buffer left mapped by it comes back.
         let bytes = bytes.max(16).next_multiple_of(256);
         if let Some(b) = self.buffers.get(name) {
             if b.size() >= bytes && b.usage() == usage {
@@ -145,6 +153,8 @@ pub struct GpuSplatter {
     queue: wgpu::Queue,
     adapter: AdapterDescription,
     max_binding: u64,
+    /// GPU memory of one chunk, all buffers together.
+    budget: u64,
     max_groups: u32,
     kernels: Kernels,
     rasterizers: Mutex<HashMap<usize, wgpu::ComputePipeline>>,
@@ -223,6 +233,9 @@ impl GpuSplatter {
         if let Some(cap) = options.max_binding_bytes {
             max_binding = max_binding.min(cap);
         }
+        // Buffer sizes are rounded up to 256 bytes (see Pool::get).
+        max_binding &= !255;
+        let budget = options.chunk_budget_bytes.unwrap_or(DEFAULT_CHUNK_BUDGET);
         // Errors that are not caught by an error scope are bugs: keep them loud.
         device.on_uncaptured_error(std::sync::Arc::new(|e: wgpu::Error| {
             tracing::error!("wgpu: {e}");
@@ -242,6 +255,7 @@ impl GpuSplatter {
             queue,
             adapter: AdapterDescription::of(&info),
             max_binding,
+            budget,
             max_groups: limits.max_compute_workgroups_per_dimension,
             kernels,
             rasterizers: Mutex::new(HashMap::new()),
@@ -344,8 +358,13 @@ impl GpuSplatter {
         let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let out = self.render_batch(scenes, settings);
         let errors = [pollster::block_on(validation.pop()), pollster::block_on(oom.pop())];
-        if let Some(e) = errors.into_iter().flatten().next() {
-            bail!("GPU splat on {}: {e}", self.adapter.name);
+        let out = match errors.into_iter().flatten().next() {
+            Some(e) => Err(anyhow!("GPU splat on {}: {e}", self.adapter.name)),
+            None => out,
+        };
+        if out.is_err() {
+            // A failed batch may leave buffers mapped or invalid: start the next afresh.
+            self.pool.lock().expect("buffer pool").buffers.clear();
         }
         out
     }
@@ -365,7 +384,7 @@ impl GpuSplatter {
             }
             check_gaussians(g).with_context(|| format!("GPU batch: scene {k}"))?;
         }
-        let chunks = plan_chunks(scenes, channels, self.max_binding)?;
+        let chunks = plan_chunks(scenes, channels, self.max_binding, self.budget)?;
         let mut pool = self.pool.lock().expect("buffer pool");
         let mut pending: Option<Readback> = None;
         let mut pieces = 0;
@@ -495,7 +514,12 @@ impl GpuSplatter {
         let view_pairs: Vec<u32> = read_u32(dev, &bounds_b)?;
 
         // 2. Sub-batches of views whose pairs fit one binding.
-        let max_pairs = (self.max_binding / 4).min(u32::MAX as u64) as u32;
+        if view_pairs.windows(2).any(|w| w[1] < w[0]) {
+            bail!("GPU splat: a chunk has more than 2^32 tile intersections");
+        }
+        // Six u32 buffers per pair (keys, values, ping-pong, tile keys, slots).
+        let max_pairs = (self.max_binding / 4).min(self.budget / 24).min(u32::MAX as u64) as u32;
+        let max_tiles = (self.max_binding / 8) as u32;
         let mut enc = dev.create_command_encoder(&Default::default());
         enc.clear_buffer(&colour_b, 0, None);
         let rasterize = self.rasterizer(channels)?;
@@ -510,7 +534,12 @@ impl GpuSplatter {
                     view_pairs[ve] - view_pairs[vb]
                 );
             }
-            while ve < views.len() && view_pairs[ve + 1] - view_pairs[vb] <= max_pairs {
+            let mut tiles_in = tiles_of_view[vb];
+            while ve < views.len()
+                && view_pairs[ve + 1] - view_pairs[vb] <= max_pairs
+                && tiles_in + tiles_of_view[ve] <= max_tiles
+            {
+                tiles_in += tiles_of_view[ve];
                 ve += 1;
             }
             let pairs = view_pairs[ve] - view_pairs[vb];
@@ -540,7 +569,7 @@ impl GpuSplatter {
                     sub_max_n.div_ceil(WORKGROUP),
                     (ve - vb) as u32,
                 )?;
-                // Depth (31 bits: depths are positive), stable; then gather each pair's tile
+                // Depth bits (positive floats order like their bits), stable; then gather each pair's tile
                 // and slot in depth order; then a stable sort by tile.
                 let (k, v) =
                     self.encode_sort(&mut enc, pool, pairs, 32, (&depth_keys, &pair_index), (&keys_tmp, &values_tmp))?;
@@ -619,7 +648,7 @@ impl GpuSplatter {
             let _ = tx.send(r);
         });
         let cams: Vec<(usize, SplatCamera)> = chunk.views.iter().map(|&(s, v)| (s, scenes[s].1[v])).collect();
-        Ok((Readback { staging, used, rx, cams, channels, views: chunk.views.clone() }, pieces))
+        Ok((Readback { staging, used, rx, cams, channels, views: chunk.views.clone(), unmapped: false }, pieces))
     }
 
     /// Exclusive prefix sum of `n` u32 in place.
@@ -819,10 +848,20 @@ struct Readback {
     cams: Vec<(usize, SplatCamera)>,
     channels: usize,
     views: Vec<(usize, usize)>,
+    unmapped: bool,
+}
+
+impl Drop for Readback {
+    fn drop(&mut self) {
+        // finish() unmaps; on an error path the buffer is still mapped or pending.
+        if !self.unmapped {
+            self.staging.unmap();
+        }
+    }
 }
 
 impl Readback {
-    fn finish(self, out: &mut [Vec<SplatImage>]) -> Result<()> {
+    fn finish(mut self, out: &mut [Vec<SplatImage>]) -> Result<()> {
         self.rx.recv().context("GPU readback lost")?.map_err(|e| anyhow!("GPU readback: {e}"))?;
         {
             let view = self.staging.get_mapped_range(..self.used).map_err(|e| anyhow!("GPU readback: {e:?}"))?;
@@ -847,6 +886,7 @@ impl Readback {
             }
         }
         self.staging.unmap();
+        self.unmapped = true;
         Ok(())
     }
 }
@@ -870,7 +910,12 @@ struct Chunk {
 }
 
 /// Greedy cut of the batch into chunks whose every buffer fits `max_binding` bytes.
-fn plan_chunks(scenes: &[(&Gaussians, &[SplatCamera])], channels: usize, max_binding: u64) -> Result<Vec<Chunk>> {
+fn plan_chunks(
+    scenes: &[(&Gaussians, &[SplatCamera])],
+    channels: usize,
+    max_binding: u64,
+    budget: u64,
+) -> Result<Vec<Chunk>> {
     #[derive(Default, Clone, Copy)]
     struct Use {
         gauss: u64,
@@ -884,6 +929,12 @@ fn plan_chunks(scenes: &[(&Gaussians, &[SplatCamera])], channels: usize, max_bin
             && u.slots * PROJECTED_BYTES <= max_binding
             && (u.slots + 1) * 4 <= max_binding
             && u.pixels * channels as u64 * 4 <= max_binding
+            // The staging buffer holds colour, alpha and depth.
+            && u.pixels * (channels as u64 + 2) * 4 <= max_binding
+            // Everything but the pair buffers (bounded per sub-batch): Gaussians,
+            // projections, offsets, outputs and two staging buffers.
+            && u.gauss * 48 + u.features * 4 + u.slots * (PROJECTED_BYTES + 4) + u.pixels * (channels as u64 + 2) * 12
+                <= budget
     };
     let mut chunks = Vec::new();
     let mut cur = Chunk { scenes: vec![], views: vec![] };
@@ -907,7 +958,7 @@ fn plan_chunks(scenes: &[(&Gaussians, &[SplatCamera])], channels: usize, max_bin
             if !fits(&next) {
                 bail!(
                     "GPU splat: scene {s} view {v} ({n} Gaussians × {channels} channels, {}×{} pixels) does not fit \
-                     a storage binding of {max_binding} bytes",
+                     a storage binding of {max_binding} bytes within a chunk budget of {budget} bytes",
                     cam.width,
                     cam.height
                 );
@@ -954,12 +1005,17 @@ mod tests {
         };
         let cams = vec![cam(); 5];
         let scenes = vec![(&g, &cams[..]), (&g, &cams[..2])];
-        // 100 slots × 48 B = 4,800 B per view: two views per chunk at 10 kB.
-        let chunks = plan_chunks(&scenes, 3, 10_000).unwrap();
+        // 100 slots × 48 B = 4,800 B and 256 pixels × 5 × 4 B = 5,120 B of staging per view:
+        // two views per chunk at 11 kB.
+        let chunks = plan_chunks(&scenes, 3, 11_000, u64::MAX).unwrap();
         let flat: Vec<(usize, usize)> = chunks.iter().flat_map(|c| c.views.clone()).collect();
         assert_eq!(flat, vec![(0, 0), (0, 1), (0, 2), (0, 3), (0, 4), (1, 0), (1, 1)]);
         assert!(chunks.iter().all(|c| c.views.len() <= 2));
         assert_eq!(chunks.len(), 4);
-        assert!(plan_chunks(&scenes, 3, 1_000).unwrap_err().to_string().contains("does not fit"));
+        assert!(plan_chunks(&scenes, 3, 1_000, u64::MAX).unwrap_err().to_string().contains("does not fit"));
+        // The total budget cuts too: one view takes 4,800 B of projections, 1,600 of
+        // Gaussians, 1,200 of features, 400 of offsets and 15,360 of outputs + staging.
+        let one_per_chunk = plan_chunks(&scenes, 3, 1 << 20, 30_000).unwrap();
+        assert_eq!(one_per_chunk.len(), 7);
     }
 }
