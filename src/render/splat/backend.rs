@@ -28,32 +28,21 @@ impl Splatter {
     pub fn select(choice: DeviceChoice, options: &GpuOptions) -> Result<Splatter> {
         Ok(match choice {
             DeviceChoice::Cpu => Splatter::Cpu,
-            DeviceChoice::Gpu => {
-                let g = GpuSplatter::open(options, true)?;
-                tracing::info!(
-                    "splatting on GPU adapter {} ({}, {})",
-                    g.adapter().name,
-                    g.adapter().backend,
-                    g.adapter().driver
-                );
-                Splatter::Gpu(Box::new(g))
-            }
+            DeviceChoice::Gpu => Splatter::gpu(GpuSplatter::open(options, true)?),
             DeviceChoice::Auto => match GpuSplatter::open(options, false) {
-                Ok(g) => {
-                    tracing::info!(
-                        "splatting on GPU adapter {} ({}, {})",
-                        g.adapter().name,
-                        g.adapter().backend,
-                        g.adapter().driver
-                    );
-                    Splatter::Gpu(Box::new(g))
-                }
+                Ok(g) => Splatter::gpu(g),
                 Err(e) => {
                     tracing::info!("splatting on the CPU: {e:#}");
                     Splatter::Cpu
                 }
             },
         })
+    }
+
+    fn gpu(g: GpuSplatter) -> Splatter {
+        let a = g.adapter();
+        tracing::info!("splatting on GPU adapter {} ({}, {})", a.name, a.backend, a.driver);
+        Splatter::Gpu(Box::new(g))
     }
 
     /// What rendered, for the manifest: {"device": "cpu"} or the adapter.

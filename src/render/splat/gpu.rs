@@ -560,6 +560,9 @@ impl GpuSplatter {
             let keys_tmp = pool.get(dev, "keys_tmp", pair_bytes, STORAGE);
             let values_tmp = pool.get(dev, "values_tmp", pair_bytes, STORAGE);
             let ranges_b = pool.get(dev, "ranges", tiles as u64 * 8, STORAGE);
+            enc.clear_buffer(&ranges_b, 0, None);
+            // With no pairs, every range stays empty and rasterize writes the background.
+            let mut sorted_slots = pair_slots.clone();
             if pairs > 0 {
                 self.dispatch(
                     &mut enc,
@@ -569,8 +572,8 @@ impl GpuSplatter {
                     sub_max_n.div_ceil(WORKGROUP),
                     (ve - vb) as u32,
                 )?;
-                // Depth bits (positive floats order like their bits), stable; then gather each pair's tile
-                // and slot in depth order; then a stable sort by tile.
+                // Depth bits (positive floats order like their bits), stable; then gather
+                // each pair's tile and slot in depth order; then a stable sort by tile.
                 let (k, v) =
                     self.encode_sort(&mut enc, pool, pairs, 32, (&depth_keys, &pair_index), (&keys_tmp, &values_tmp))?;
                 let (gk, gv) = if k == &depth_keys { (&keys_tmp, &values_tmp) } else { (&depth_keys, &pair_index) };
@@ -584,7 +587,6 @@ impl GpuSplatter {
                 let tile_bits = 32 - (tiles.max(2) - 1).leading_zeros();
                 let (gk2, gv2) = (k.clone(), v.clone());
                 let (sk, sv) = self.encode_sort(&mut enc, pool, pairs, tile_bits, (gk, gv), (&gk2, &gv2))?;
-                enc.clear_buffer(&ranges_b, 0, None);
                 self.dispatch_1d(
                     &mut enc,
                     &self.kernels.tile_ranges,
@@ -592,45 +594,25 @@ impl GpuSplatter {
                     &[(1, sk), (2, &ranges_b)],
                     pairs.div_ceil(WORKGROUP),
                 )?;
-                let sv = sv.clone();
-                self.dispatch_1d(
-                    &mut enc,
-                    &rasterize,
-                    &Params { n: tiles, ..sub },
-                    &[
-                        (1, &views_b),
-                        (2, &projected_b),
-                        (3, &features_b),
-                        (4, &sv),
-                        (5, &ranges_b),
-                        (6, &bg_b),
-                        (7, &colour_b),
-                        (8, &alpha_b),
-                        (9, &depth_b),
-                    ],
-                    tiles,
-                )?;
-            } else {
-                // Nothing visible: rasterize still writes background, alpha and depth.
-                enc.clear_buffer(&ranges_b, 0, None);
-                self.dispatch_1d(
-                    &mut enc,
-                    &rasterize,
-                    &Params { n: tiles, ..sub },
-                    &[
-                        (1, &views_b),
-                        (2, &projected_b),
-                        (3, &features_b),
-                        (4, &pair_slots),
-                        (5, &ranges_b),
-                        (6, &bg_b),
-                        (7, &colour_b),
-                        (8, &alpha_b),
-                        (9, &depth_b),
-                    ],
-                    tiles,
-                )?;
+                sorted_slots = sv.clone();
             }
+            self.dispatch_1d(
+                &mut enc,
+                &rasterize,
+                &Params { n: tiles, ..sub },
+                &[
+                    (1, &views_b),
+                    (2, &projected_b),
+                    (3, &features_b),
+                    (4, &sorted_slots),
+                    (5, &ranges_b),
+                    (6, &bg_b),
+                    (7, &colour_b),
+                    (8, &alpha_b),
+                    (9, &depth_b),
+                ],
+                tiles,
+            )?;
             vb = ve;
         }
         // 3. Images to a staging buffer (two, alternating, so the next chunk's outputs
@@ -710,13 +692,44 @@ impl GpuSplatter {
         Ok(src)
     }
 
-    /// Dispatch with bindings 1.. in order and a (x, y) grid.
+    /// Dispatch with bindings 1.. in order and an (x, y) grid.
     fn dispatch(
         &self,
         enc: &mut wgpu::CommandEncoder,
         pipeline: &wgpu::ComputePipeline,
         params: &Params,
         buffers: &[&wgpu::Buffer],
+        x: u32,
+        y: u32,
+    ) -> Result<()> {
+        let numbered: Vec<(u32, &wgpu::Buffer)> = buffers.iter().enumerate().map(|(k, b)| (k as u32 + 1, *b)).collect();
+        self.dispatch_grid(enc, pipeline, params, &numbered, x, y)
+    }
+
+    /// Dispatch of `groups` workgroups folded into 2D, with explicit binding numbers.
+    fn dispatch_1d(
+        &self,
+        enc: &mut wgpu::CommandEncoder,
+        pipeline: &wgpu::ComputePipeline,
+        params: &Params,
+        buffers: &[(u32, &wgpu::Buffer)],
+        groups: u32,
+    ) -> Result<()> {
+        if groups == 0 {
+            return Ok(());
+        }
+        let x = groups.min(self.max_groups);
+        let params = Params { groups_x: x, ..*params };
+        self.dispatch_grid(enc, pipeline, &params, buffers, x, groups.div_ceil(x))
+    }
+
+    /// One compute pass: the params uniform at binding 0, `buffers` at their numbers.
+    fn dispatch_grid(
+        &self,
+        enc: &mut wgpu::CommandEncoder,
+        pipeline: &wgpu::ComputePipeline,
+        params: &Params,
+        buffers: &[(u32, &wgpu::Buffer)],
         x: u32,
         y: u32,
     ) -> Result<()> {
@@ -735,61 +748,19 @@ impl GpuSplatter {
             usage: wgpu::BufferUsages::UNIFORM,
         });
         let mut entries = vec![wgpu::BindGroupEntry { binding: 0, resource: params_b.as_entire_binding() }];
-        for (k, b) in buffers.iter().enumerate() {
-            entries.push(wgpu::BindGroupEntry { binding: k as u32 + 1, resource: b.as_entire_binding() });
-        }
-        self.pass(enc, pipeline, &entries, x, y);
-        Ok(())
-    }
-
-    /// Dispatch of `groups` workgroups folded into 2D, with explicit binding numbers.
-    fn dispatch_1d(
-        &self,
-        enc: &mut wgpu::CommandEncoder,
-        pipeline: &wgpu::ComputePipeline,
-        params: &Params,
-        buffers: &[(u32, &wgpu::Buffer)],
-        groups: u32,
-    ) -> Result<()> {
-        if groups == 0 {
-            return Ok(());
-        }
-        let x = groups.min(self.max_groups);
-        let y = groups.div_ceil(x);
-        if y > self.max_groups {
-            bail!("GPU splat: {groups} workgroups exceed the adapter's grid");
-        }
-        let params = Params { groups_x: x, ..*params };
-        let params_b = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-            label: Some("params"),
-            contents: bytemuck::bytes_of(&params),
-            usage: wgpu::BufferUsages::UNIFORM,
-        });
-        let mut entries = vec![wgpu::BindGroupEntry { binding: 0, resource: params_b.as_entire_binding() }];
         for (k, b) in buffers {
             entries.push(wgpu::BindGroupEntry { binding: *k, resource: b.as_entire_binding() });
         }
-        self.pass(enc, pipeline, &entries, x, y);
-        Ok(())
-    }
-
-    fn pass(
-        &self,
-        enc: &mut wgpu::CommandEncoder,
-        pipeline: &wgpu::ComputePipeline,
-        entries: &[wgpu::BindGroupEntry],
-        x: u32,
-        y: u32,
-    ) {
         let bind = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: None,
             layout: &pipeline.get_bind_group_layout(0),
-            entries,
+            entries: &entries,
         });
         let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: None, timestamp_writes: None });
         pass.set_pipeline(pipeline);
         pass.set_bind_group(0, &bind, &[]);
         pass.dispatch_workgroups(x, y, 1);
+        Ok(())
     }
 }
 
