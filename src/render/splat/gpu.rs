@@ -174,7 +174,7 @@ pub fn adapters() -> Vec<AdapterDescription> {
 
 impl GpuSplatter {
     /// Opens the adapter that `WGPU_ADAPTER_NAME` names (a substring of its name), or
-    /// else wgpu's default for `WGPU_POWER_PREF`; backends follow `WGPU_BACKEND`. With
+    /// else the first of discrete, integrated, virtual, other, CPU adapters; backends follow `WGPU_BACKEND`. With
     /// `allow_software = false`, a CPU adapter (lavapipe, SwiftShader) is refused unless
     /// `WGPU_ADAPTER_NAME` asked for it.
     pub fn open(options: &GpuOptions, allow_software: bool) -> Result<GpuSplatter> {
