@@ -1,13 +1,12 @@
 // Exclusive prefix sum of u32 over any length: scan_blocks scans blocks of 256 and writes
 // each block's total; the driver scans the totals the same way (recursively) and
 // scan_add adds each block's offset. No subgroup operations: one element per thread,
-// Hillis-Steele steps in workgroup memory, so any subgroup size gives the same result.
+// Hillis-Steele steps in workgroup memory (workgroup_exclusive_scan in
+// splat_common.wgsl), so any subgroup size gives the same result.
 
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read_write> data: array<u32>;
 @group(0) @binding(2) var<storage, read_write> block_sums: array<u32>;
-
-var<workgroup> temp: array<u32, 256>;
 
 @compute @workgroup_size(256)
 fn scan_blocks(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
@@ -17,24 +16,13 @@ fn scan_blocks(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
     if (i < params.n) {
         x = data[i];
     }
-    temp[li] = x;
-    workgroupBarrier();
-    for (var d = 1u; d < WORKGROUP; d = d << 1u) {
-        var add = 0u;
-        if (li >= d) {
-            add = temp[li - d];
-        }
-        workgroupBarrier();
-        temp[li] += add;
-        workgroupBarrier();
-    }
-    // temp holds the inclusive scan.
+    let scan = workgroup_exclusive_scan(li, x);
     if (i < params.n) {
-        data[i] = temp[li] - x;
+        data[i] = scan.x;
     }
     // A 2D-folded dispatch may have groups past the last block: they write nothing.
-    if (li == WORKGROUP - 1u && b < (params.n + WORKGROUP - 1u) / WORKGROUP) {
-        block_sums[b] = temp[li];
+    if (li == 0u && b < (params.n + WORKGROUP - 1u) / WORKGROUP) {
+        block_sums[b] = scan.y;
     }
 }
 

@@ -20,7 +20,6 @@ const INVALID_DIGIT: u32 = 256u;
 @group(0) @binding(5) var<storage, read_write> values_out: array<u32>;
 
 var<workgroup> histogram: array<atomic<u32>, 256>;
-var<workgroup> scan_temp: array<u32, 256>;
 var<workgroup> local_keys: array<u32, 256>;
 var<workgroup> local_values: array<u32, 256>;
 var<workgroup> local_digits: array<u32, 256>;
@@ -47,24 +46,6 @@ fn sort_histogram(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocatio
     }
     workgroupBarrier();
     block_table[li * params.blocks + b] = atomicLoad(&histogram[li]);
-}
-
-// Exclusive scan of one value per thread over the workgroup: (prefix, total).
-fn workgroup_exclusive_scan(li: u32, x: u32) -> vec2<u32> {
-    scan_temp[li] = x;
-    workgroupBarrier();
-    for (var d = 1u; d < WORKGROUP; d = d << 1u) {
-        var add = 0u;
-        if (li >= d) {
-            add = scan_temp[li - d];
-        }
-        workgroupBarrier();
-        scan_temp[li] += add;
-        workgroupBarrier();
-    }
-    let result = vec2<u32>(scan_temp[li] - x, scan_temp[WORKGROUP - 1u]);
-    workgroupBarrier();
-    return result;
 }
 
 @compute @workgroup_size(256)

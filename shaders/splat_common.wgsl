@@ -62,3 +62,24 @@ struct Params {
 fn linear_group(wg: vec3<u32>, p: Params) -> u32 {
     return wg.x + wg.y * p.groups_x;
 }
+
+// Workgroup memory of workgroup_exclusive_scan (only kernels that call it have it).
+var<workgroup> scan_temp: array<u32, 256>;
+
+// Exclusive scan of one value per thread over the workgroup: (prefix, total).
+fn workgroup_exclusive_scan(li: u32, x: u32) -> vec2<u32> {
+    scan_temp[li] = x;
+    workgroupBarrier();
+    for (var d = 1u; d < WORKGROUP; d = d << 1u) {
+        var add = 0u;
+        if (li >= d) {
+            add = scan_temp[li - d];
+        }
+        workgroupBarrier();
+        scan_temp[li] += add;
+        workgroupBarrier();
+    }
+    let result = vec2<u32>(scan_temp[li] - x, scan_temp[WORKGROUP - 1u]);
+    workgroupBarrier();
+    return result;
+}

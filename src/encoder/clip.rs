@@ -235,44 +235,34 @@ impl ClipVision {
         let threads = rayon::current_num_threads().max(1);
         let workers = threads.min(slices);
         let inner = (threads / workers).max(1);
+        let pools = (0..workers)
+            .map(|_| rayon::ThreadPoolBuilder::new().num_threads(inner).build())
+            .collect::<std::result::Result<Vec<_>, _>>()
+            .map_err(|e| anyhow!("encoder thread pool: {e}"))?;
         let next = std::sync::atomic::AtomicUsize::new(0);
-        let mut parts: Vec<Option<Result<ClipOutput>>> = (0..slices).map(|_| None).collect();
-        let done: Vec<Vec<(usize, Result<ClipOutput>)>> = std::thread::scope(|scope| {
-            let handles: Vec<_> = (0..workers)
-                .map(|_| {
-                    scope.spawn(|| -> Vec<(usize, Result<ClipOutput>)> {
-                        let pool = match rayon::ThreadPoolBuilder::new().num_threads(inner).build() {
-                            Ok(p) => p,
-                            Err(e) => return vec![(usize::MAX, Err(anyhow!("encoder thread pool: {e}")))],
-                        };
+        // Workers take the next slice until none is left; slices are put back in order.
+        let mut done: Vec<(usize, Result<ClipOutput>)> = std::thread::scope(|scope| {
+            let handles: Vec<_> = pools
+                .iter()
+                .map(|pool| {
+                    let next = &next;
+                    scope.spawn(move || {
                         let mut mine = Vec::new();
                         loop {
                             let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                             if k >= slices {
-                                break;
+                                return mine;
                             }
-                            let start = k * slice;
-                            let len = slice.min(n - start);
-                            let out = pool.install(|| {
-                                let x = pixels.narrow(0, start, len)?;
-                                self.forward_whole(&x)
-                            });
-                            mine.push((k, out));
+                            let (start, len) = (k * slice, slice.min(n - k * slice));
+                            mine.push((k, pool.install(|| self.forward_whole(&pixels.narrow(0, start, len)?))));
                         }
-                        mine
                     })
                 })
                 .collect();
-            handles.into_iter().map(|h| h.join().expect("encoder worker panicked")).collect()
+            handles.into_iter().flat_map(|h| h.join().expect("encoder worker panicked")).collect()
         });
-        for (k, out) in done.into_iter().flatten() {
-            if k == usize::MAX {
-                return Err(out.err().unwrap_or_else(|| anyhow!("encoder worker failed")));
-            }
-            parts[k] = Some(out);
-        }
-        let parts: Vec<ClipOutput> =
-            parts.into_iter().map(|p| p.expect("every slice encoded")).collect::<Result<_>>()?;
+        done.sort_by_key(|(k, _)| *k);
+        let parts: Vec<ClipOutput> = done.into_iter().map(|(_, out)| out).collect::<Result<_>>()?;
         let cat = |f: fn(&ClipOutput) -> &Tensor| -> Result<Tensor> {
             Ok(Tensor::cat(&parts.iter().map(f).collect::<Vec<_>>(), 0)?)
         };

@@ -63,10 +63,6 @@ impl Splatter {
         }
     }
 
-    pub fn is_gpu(&self) -> bool {
-        matches!(self, Splatter::Gpu(_))
-    }
-
     /// Every camera of every scene (one GPU submission per chunk; rayon on the CPU).
     pub fn render(
         &self,

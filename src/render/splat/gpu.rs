@@ -163,15 +163,6 @@ pub struct GpuSplatter {
     last_pieces: std::sync::atomic::AtomicUsize,
 }
 
-/// Adapters this process can use, in wgpu's order.
-pub fn adapters() -> Vec<AdapterDescription> {
-    let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
-    pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()))
-        .iter()
-        .map(|a| AdapterDescription::of(&a.get_info()))
-        .collect()
-}
-
 impl GpuSplatter {
     /// Opens the adapter that `WGPU_ADAPTER_NAME` names (a substring of its name), or
     /// else the first of discrete, integrated, virtual, other, CPU adapters; backends follow `WGPU_BACKEND`. With
@@ -289,17 +280,8 @@ impl GpuSplatter {
         let mut enc = dev.create_command_encoder(&Default::default());
         let (k, v) = self.encode_sort(&mut enc, &mut pool, n, bits, (&ka, &va), (&kb, &vb))?;
         let (k, v) = (k.clone(), v.clone());
-        let out = dev.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("sort readback"),
-            size: (n as u64 * 8).max(8),
-            usage: READBACK,
-            mapped_at_creation: false,
-        });
-        enc.copy_buffer_to_buffer(&k, 0, &out, 0, n as u64 * 4);
-        enc.copy_buffer_to_buffer(&v, 0, &out, n as u64 * 4, n as u64 * 4);
-        self.queue.submit([enc.finish()]);
-        let mut all = read_u32(dev, &out)?;
-        all.truncate(2 * n as usize);
+        let bytes = n as u64 * 4;
+        let mut all = self.submit_and_read(enc, &[(&k, 0, bytes), (&v, 0, bytes)])?;
         let values = all.split_off(n as usize);
         Ok((all, values))
     }
@@ -312,17 +294,41 @@ impl GpuSplatter {
         let b = upload(dev, &self.queue, &mut pool, "pair_offsets", bytemuck::cast_slice(data));
         let mut enc = dev.create_command_encoder(&Default::default());
         self.encode_scan(&mut enc, &b, n)?;
-        let out = dev.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("scan readback"),
-            size: (n as u64 * 4).max(4),
+        self.submit_and_read(enc, &[(&b, 0, n as u64 * 4)])
+    }
+
+    /// Copies each (buffer, offset, bytes) piece into one readback buffer, submits `enc`,
+    /// waits for the queue and returns the pieces' u32s back to back. (A previous chunk's
+    /// pending image readback is mapped by the same wait.)
+    fn submit_and_read(&self, mut enc: wgpu::CommandEncoder, pieces: &[(&wgpu::Buffer, u64, u64)]) -> Result<Vec<u32>> {
+        let total: u64 = pieces.iter().map(|p| p.2).sum();
+        let out = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size: total.max(4),
             usage: READBACK,
             mapped_at_creation: false,
         });
-        enc.copy_buffer_to_buffer(&b, 0, &out, 0, n as u64 * 4);
+        let mut at = 0;
+        for &(buffer, offset, bytes) in pieces {
+            if bytes > 0 {
+                enc.copy_buffer_to_buffer(buffer, offset, &out, at, bytes);
+            }
+            at += bytes;
+        }
         self.queue.submit([enc.finish()]);
-        let mut v = read_u32(dev, &out)?;
-        v.truncate(n as usize);
-        Ok(v)
+        let (tx, rx) = mpsc::channel();
+        out.slice(..).map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| anyhow!("GPU wait: {e}"))?;
+        rx.recv().context("GPU readback lost")?.map_err(|e| anyhow!("GPU readback: {e}"))?;
+        let mut data = {
+            let view = out.get_mapped_range(..).map_err(|e| anyhow!("GPU readback: {e:?}"))?;
+            bytemuck::cast_slice::<u8, u32>(&view).to_vec()
+        };
+        out.unmap();
+        data.truncate((total / 4) as usize);
+        Ok(data)
     }
 
     /// The largest storage binding this splatter uses, in bytes.
@@ -500,18 +506,10 @@ impl GpuSplatter {
             )?;
         }
         self.encode_scan(&mut enc, &offsets_b, slots + 1)?;
-        let bounds_b = dev.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("view pair offsets"),
-            size: (n_views as u64 + 1) * 4,
-            usage: READBACK,
-            mapped_at_creation: false,
-        });
-        for (k, v) in views.iter().enumerate() {
-            enc.copy_buffer_to_buffer(&offsets_b, v.gauss[2] as u64 * 4, &bounds_b, k as u64 * 4, 4);
-        }
-        enc.copy_buffer_to_buffer(&offsets_b, slots as u64 * 4, &bounds_b, n_views as u64 * 4, 4);
-        self.queue.submit([enc.finish()]);
-        let view_pairs: Vec<u32> = read_u32(dev, &bounds_b)?;
+        // Each view's first pair, and the chunk's pair count.
+        let bounds: Vec<(&wgpu::Buffer, u64, u64)> =
+            views.iter().map(|v| v.gauss[2]).chain([slots]).map(|slot| (&offsets_b, slot as u64 * 4, 4)).collect();
+        let view_pairs = self.submit_and_read(enc, &bounds)?;
 
         // 2. Sub-batches of views whose pairs fit one binding.
         if view_pairs.windows(2).any(|w| w[1] < w[0]) {
@@ -630,7 +628,7 @@ impl GpuSplatter {
             let _ = tx.send(r);
         });
         let cams: Vec<(usize, SplatCamera)> = chunk.views.iter().map(|&(s, v)| (s, scenes[s].1[v])).collect();
-        Ok((Readback { staging, used, rx, cams, channels, views: chunk.views.clone(), unmapped: false }, pieces))
+        Ok((Readback { staging, used, rx, cams, channels, unmapped: false }, pieces))
     }
 
     /// Exclusive prefix sum of `n` u32 in place.
@@ -794,23 +792,6 @@ fn upload(dev: &wgpu::Device, queue: &wgpu::Queue, pool: &mut Pool, name: &'stat
     b
 }
 
-/// Waits for the queue and reads `buffer` (a previous chunk's pending readback is mapped
-/// by the same wait).
-fn read_u32(dev: &wgpu::Device, buffer: &wgpu::Buffer) -> Result<Vec<u32>> {
-    let (tx, rx) = mpsc::channel();
-    buffer.slice(..).map_async(wgpu::MapMode::Read, move |r| {
-        let _ = tx.send(r);
-    });
-    dev.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| anyhow!("GPU wait: {e}"))?;
-    rx.recv().context("GPU readback lost")?.map_err(|e| anyhow!("GPU readback: {e}"))?;
-    let data = {
-        let view = buffer.get_mapped_range(..).map_err(|e| anyhow!("GPU readback: {e:?}"))?;
-        bytemuck::cast_slice::<u8, u32>(&view).to_vec()
-    };
-    buffer.unmap();
-    Ok(data)
-}
-
 /// A chunk's images on their way back.
 struct Readback {
     staging: wgpu::Buffer,
@@ -818,7 +799,6 @@ struct Readback {
     rx: mpsc::Receiver<Result<(), wgpu::BufferAsyncError>>,
     cams: Vec<(usize, SplatCamera)>,
     channels: usize,
-    views: Vec<(usize, usize)>,
     unmapped: bool,
 }
 
@@ -842,9 +822,8 @@ impl Readback {
             let (colour, rest) = data.split_at(pixels * ch);
             let (alpha, depth) = rest.split_at(pixels);
             let mut base = 0usize;
-            for (k, (s, cam)) in self.cams.iter().enumerate() {
+            for (s, cam) in &self.cams {
                 let n = (cam.width * cam.height) as usize;
-                debug_assert_eq!(out[*s].len(), self.views[k].1, "views come back in order");
                 out[*s].push(SplatImage {
                     width: cam.width,
                     height: cam.height,
