@@ -1,20 +1,22 @@
 //! CLIP ViT-B/16 vision tower on candle: 12 views at 224² with random weights (timing
-//! only), with 1 and 2 rayon threads, as one forward and in slices. `tools/clip_bench.py` times PyTorch on the same
+//! only), with 1 and 2 rayon threads, as one forward and in slices, for the fused forward
+//! (what the pipeline runs) and candle-transformers' reference forward. `tools/clip_bench.py` times PyTorch on the same
 //! model and batch; run both in one session and record them together in BENCHMARKS.md.
 
 use std::time::Instant;
 
-use unitedvln::encoder::{ClipConfig, ClipVision, Weights};
+use unitedvln::encoder::{ClipConfig, ClipVision, Forward, Weights};
 
 fn main() {
     let cfg = ClipConfig::default();
-    let enc = ClipVision::load(&Weights::Random(0), &cfg).unwrap();
     let n = 12;
     let pixels: Vec<f32> = (0..n * 3 * 224 * 224).map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0).collect();
-    let batch = enc.batch(pixels, n).unwrap();
     // slice 0: the whole batch in one forward (candle's own threading); otherwise slices
     // of that many images encoded side by side (what ClipVision::forward does).
-    for slice in [0usize, 3] {
+    let runs = [(Forward::Reference, 3usize), (Forward::Fused, 0), (Forward::Fused, 3)];
+    for (forward, slice) in runs {
+        let enc = ClipVision::load_with(&Weights::Random(0), &cfg, forward).unwrap();
+        let batch = enc.batch(pixels.clone(), n).unwrap();
         for threads in [1usize, 2] {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
             // candle's CPU matmul sizes its parallelism from RAYON_NUM_THREADS.
@@ -29,7 +31,7 @@ fn main() {
             let m = times[1];
             let how = if slice == 0 { "one forward".to_string() } else { format!("slices of {slice}") };
             println!(
-                "candle ViT-B/16, {n} views, {how}, {threads} thread(s): median {m:.3} s = {:.2} images/s",
+                "candle ViT-B/16, {forward:?} forward, {n} views, {how}, {threads} thread(s): median {m:.3} s = {:.2} images/s",
                 n as f64 / m
             );
         }

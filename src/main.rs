@@ -98,6 +98,9 @@ enum Command {
         /// Also write the patch grid: hidden (last-layer tokens) or projected.
         #[arg(long)]
         patch_grid: Option<String>,
+        /// fused (what the pipeline runs) or reference (candle-transformers' model, op for op).
+        #[arg(long, value_enum, default_value = "fused")]
+        forward: unitedvln::encoder::Forward,
         #[arg(long)]
         out: PathBuf,
     },
@@ -247,6 +250,7 @@ fn embed(
     images: &[PathBuf],
     raw_npy: Option<&Path>,
     patch_grid: Option<&str>,
+    forward: unitedvln::encoder::Forward,
     out: &Path,
 ) -> Result<()> {
     use unitedvln::encoder::{files, ClipConfig, ClipVision, PatchFeatures, Weights};
@@ -260,7 +264,7 @@ fn embed(
         Some("projected") => Some(PatchFeatures::Projected),
         Some(other) => bail!("--patch-grid: '{other}' is not hidden or projected"),
     };
-    let enc = ClipVision::load(&Weights::parse(weights)?, &cfg)?;
+    let enc = ClipVision::load_with(&Weights::parse(weights)?, &cfg, forward)?;
     let (names, batch) = match (raw_npy, images.is_empty()) {
         (Some(p), true) => files::load_npy(&enc, p)?,
         (None, false) => files::load_images(&enc, &files::image_files(images)?)?,
@@ -313,8 +317,8 @@ fn main() -> ExitCode {
         Command::Splat { gaussians, cameras, out, episode, step, alpha_max, background, device } => {
             splat(gaussians, cameras, out, episode.as_deref(), *step, *alpha_max, background, *device)
         }
-        Command::Embed { weights, config, images, raw_npy, patch_grid, out } => {
-            embed(weights, config.as_deref(), images, raw_npy.as_deref(), patch_grid.as_deref(), out)
+        Command::Embed { weights, config, images, raw_npy, patch_grid, forward, out } => {
+            embed(weights, config.as_deref(), images, raw_npy.as_deref(), patch_grid.as_deref(), *forward, out)
         }
         Command::Report { root, worst, gallery, gallery_views } => {
             unitedvln::report::report(root, *worst).and_then(|text| {

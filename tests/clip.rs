@@ -4,7 +4,7 @@
 
 use unitedvln::encoder::clip::{check_weights, l2_normalise};
 use unitedvln::encoder::preprocess::clip_preprocess;
-use unitedvln::encoder::{ClipConfig, ClipVision, PatchFeatures, Weights};
+use unitedvln::encoder::{ClipConfig, ClipVision, Forward, PatchFeatures, Weights};
 
 const DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/clip");
 
@@ -171,39 +171,43 @@ fn embed_cli_matches_transformers_on_a_raw_batch() {
         .unwrap()
         .write_npy(&npy)
         .unwrap();
-    let out = dir.path().join("e.parquet");
     let cfg =
         r#"{"hidden": 64, "intermediate": 128, "layers": 2, "heads": 4, "patch": 16, "image": 224, "projection": 32}"#;
-    let o = std::process::Command::new(env!("CARGO_BIN_EXE_unitedvln"))
-        .args([
-            "embed",
-            "--weights",
-            &format!("{DIR}/model.safetensors"),
-            "--config",
-            cfg,
-            "--raw-npy",
-            npy.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let b: Vec<_> = unitedvln::dataset::open_part(&out, unitedvln::dataset::spec("embeddings").unwrap(), 16)
-        .unwrap()
-        .map(|b| b.unwrap())
-        .collect();
-    let emb = b[0].column_by_name("image_embeds").unwrap().as_any().downcast_ref::<FixedSizeListArray>().unwrap();
-    let got = emb.values().as_any().downcast_ref::<Float32Array>().unwrap().values().to_vec();
-    // transformers' image_embeds, normalised.
-    let gold = f32s(&format!("{DIR}/outputs.bin"));
-    let want = &gold[gold.len() - 64..];
-    for (g, w) in got.chunks(32).zip(want.chunks(32)) {
-        let n = w.iter().map(|v| v * v).sum::<f32>().sqrt();
-        let w: Vec<f32> = w.iter().map(|v| v / n).collect();
-        assert!(max_abs(g, &w) < 1e-4);
+    for forward in ["fused", "reference"] {
+        let out = dir.path().join(format!("e-{forward}.parquet"));
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_unitedvln"))
+            .args([
+                "embed",
+                "--weights",
+                &format!("{DIR}/model.safetensors"),
+                "--config",
+                cfg,
+                "--raw-npy",
+                npy.to_str().unwrap(),
+                "--forward",
+                forward,
+                "--out",
+                out.to_str().unwrap(),
+            ])
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let b: Vec<_> = unitedvln::dataset::open_part(&out, unitedvln::dataset::spec("embeddings").unwrap(), 16)
+            .unwrap()
+            .map(|b| b.unwrap())
+            .collect();
+        let emb = b[0].column_by_name("image_embeds").unwrap().as_any().downcast_ref::<FixedSizeListArray>().unwrap();
+        let got = emb.values().as_any().downcast_ref::<Float32Array>().unwrap().values().to_vec();
+        // transformers' image_embeds, normalised.
+        let gold = f32s(&format!("{DIR}/outputs.bin"));
+        let want = &gold[gold.len() - 64..];
+        for (g, w) in got.chunks(32).zip(want.chunks(32)) {
+            let n = w.iter().map(|v| v * v).sum::<f32>().sqrt();
+            let w: Vec<f32> = w.iter().map(|v| v / n).collect();
+            assert!(max_abs(g, &w) < 1e-4, "{forward}");
+        }
+        assert_eq!(b[0].column_by_name("patch_grid").unwrap().null_count(), 2);
     }
-    assert_eq!(b[0].column_by_name("patch_grid").unwrap().null_count(), 2);
 }
 
 #[test]
@@ -227,4 +231,74 @@ fn sliced_forward_gives_the_same_bits_with_any_thread_count() {
         assert!(max_abs(a, b) <= 1e-5, "{}", max_abs(a, b));
     }
     assert_eq!(one[0].len(), 5 * 197 * 64);
+}
+
+/// Weights large enough that attention is far from uniform and GELU far from linear (the
+/// HF-initialised σ = 0.02 leaves scores near zero, where a wrong scale or softmax hides).
+fn strong_weights(cfg: &ClipConfig, seed: u64, path: &std::path::Path) {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut tensors = std::collections::HashMap::new();
+    for (name, shape) in cfg.tensor_shapes() {
+        let n: usize = shape.iter().product();
+        let gain = name.contains("norm") && name.ends_with("weight");
+        let (base, scale) = if gain {
+            (1.0, 0.2)
+        } else if name.contains("_proj.weight") {
+            (0.0, 0.25)
+        } else {
+            (0.0, 0.12)
+        };
+        let v: Vec<f32> = (0..n).map(|_| base + scale * (rng.random::<f32>() * 2.0 - 1.0) * 1.7).collect();
+        tensors.insert(name, candle_core::Tensor::from_vec(v, shape, &candle_core::Device::Cpu).unwrap());
+    }
+    candle_core::safetensors::save(&tensors, path).unwrap();
+}
+
+#[test]
+fn fused_forward_matches_candle_transformers() {
+    let dir = tempfile::tempdir().unwrap();
+    // ViT-tiny at 224² (197 tokens, head dim 16) and an odd shape: 26 tokens, head dim 24
+    // (a scale that is not a power of two), rows that are not a multiple of the 16 lanes.
+    let odd = ClipConfig { hidden: 96, intermediate: 200, layers: 3, heads: 4, patch: 16, image: 80, projection: 40 };
+    for (k, (cfg, n)) in [(tiny(), 5usize), (odd, 4)].into_iter().enumerate() {
+        let path = dir.path().join(format!("w{k}.safetensors"));
+        strong_weights(&cfg, 11 + k as u64, &path);
+        let weights = Weights::File(path);
+        let fused = ClipVision::load_with(&weights, &cfg, Forward::Fused).unwrap();
+        let reference = ClipVision::load_with(&weights, &cfg, Forward::Reference).unwrap();
+        let x = fused.batch(input_batch(n, cfg.image), n).unwrap();
+        let (a, b) = (fused.forward(&x).unwrap(), reference.forward(&x).unwrap());
+        for (name, ta, tb) in [
+            ("last_hidden", &a.last_hidden, &b.last_hidden),
+            ("pooled", &a.pooled, &b.pooled),
+            ("image_embeds", &a.image_embeds, &b.image_embeds),
+        ] {
+            assert_eq!(ta.dims(), tb.dims(), "{name}");
+            let (va, vb): (Vec<f32>, Vec<f32>) =
+                (ta.flatten_all().unwrap().to_vec1().unwrap(), tb.flatten_all().unwrap().to_vec1().unwrap());
+            let big = vb.iter().fold(0f32, |m, v| m.max(v.abs()));
+            let err = max_abs(&va, &vb);
+            assert!(err <= 2e-5 * big.max(1.0), "config {k}, {name}: max abs {err} (values up to {big})");
+        }
+    }
+}
+
+#[test]
+fn fused_exp_is_within_two_ulp() {
+    use unitedvln::encoder::fused_ops::exp;
+    let mut worst = 0f64;
+    let steps = 2_000_000;
+    for i in 0..=steps {
+        let x = -86.6 + 175.3 * i as f64 / steps as f64;
+        let (got, want) = (exp(x as f32) as f64, (x as f32 as f64).exp());
+        worst = worst.max(((got - want) / want).abs());
+    }
+    // 2 ulp of a float is at most 2 · 2⁻²³ relative.
+    assert!(worst <= 2.0 * f32::EPSILON as f64, "worst relative error {worst:e}");
+    assert_eq!(exp(0.0), 1.0);
+    assert_eq!(exp(1000.0), f32::INFINITY);
+    assert!(exp(-1000.0) > 0.0 && exp(-1000.0) < 2.5e-38);
+    assert!(exp(88.7).is_finite() && exp(88.8) == f32::INFINITY);
+    assert!(exp(f32::NAN).is_nan());
 }

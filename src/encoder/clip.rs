@@ -1,6 +1,8 @@
-//! CLIP's vision tower on candle: candle-transformers' `ClipVisionTransformer` with a
-//! hand-built config (ViT-B/16 by default), Hugging Face tensor names, and the visual
-//! projection.
+//! CLIP's vision tower on candle with a hand-built config (ViT-B/16 by default), Hugging
+//! Face tensor names, and the visual projection. Two forwards over the same weights:
+//! [`Forward::Fused`] ([`super::vision_tower`], what the pipeline runs) and
+//! [`Forward::Reference`], candle-transformers' `ClipVisionTransformer`, kept to check the
+//! fused one against and for anyone who wants the stock model.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -10,6 +12,8 @@ use candle_core::{DType, Device, IndexOp, Tensor, D};
 use candle_nn::{Module, VarBuilder};
 use candle_transformers::models::clip::text_model::Activation;
 use candle_transformers::models::clip::vision_model::{ClipVisionConfig, ClipVisionTransformer};
+
+use super::vision_tower::VisionTower;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -140,9 +144,25 @@ pub struct ClipOutput {
     pub image_embeds: Tensor,
 }
 
+/// Which implementation of the vision tower runs (`unitedvln embed --forward`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Forward {
+    /// Fused element-wise passes ([`super::vision_tower::VisionTower`]); the default.
+    #[default]
+    Fused,
+    /// candle-transformers' `ClipVisionTransformer`, op for op.
+    Reference,
+}
+
+enum Tower {
+    Fused(VisionTower),
+    Reference(ClipVisionTransformer),
+}
+
 pub struct ClipVision {
     pub config: ClipConfig,
-    model: ClipVisionTransformer,
+    tower: Tower,
     post_layernorm: candle_nn::LayerNorm,
     projection: candle_nn::Linear,
     pub device: Device,
@@ -191,7 +211,12 @@ pub fn check_weights(path: &Path, config: &ClipConfig) -> Result<()> {
 }
 
 impl ClipVision {
+    /// Loads the fused forward (what the pipeline runs).
     pub fn load(weights: &Weights, config: &ClipConfig) -> Result<ClipVision> {
+        Self::load_with(weights, config, Forward::Fused)
+    }
+
+    pub fn load_with(weights: &Weights, config: &ClipConfig, forward: Forward) -> Result<ClipVision> {
         if config.hidden % config.heads != 0 || config.image % config.patch != 0 {
             bail!("encoder config: hidden must be a multiple of heads and image of patch");
         }
@@ -207,19 +232,23 @@ impl ClipVision {
                 VarBuilder::from_tensors(random_tensors(config, *seed, &device)?, DType::F32, &device)
             }
         };
-        let model = ClipVisionTransformer::new(vb.pp("vision_model"), &config.vision())?;
+        let tower = match forward {
+            Forward::Fused => Tower::Fused(VisionTower::new(vb.pp("vision_model"), config)?),
+            Forward::Reference => {
+                Tower::Reference(ClipVisionTransformer::new(vb.pp("vision_model"), &config.vision())?)
+            }
+        };
         let post_layernorm = candle_nn::layer_norm(config.hidden, 1e-5, vb.pp("vision_model.post_layernorm"))?;
         let projection = candle_nn::linear_no_bias(config.hidden, config.projection, vb.pp("visual_projection"))?;
-        Ok(ClipVision { config: config.clone(), model, post_layernorm, projection, device })
+        Ok(ClipVision { config: config.clone(), tower, post_layernorm, projection, device })
     }
 
     /// Runs a normalised (B, 3, image, image) batch.
     ///
     /// The batch is cut into slices of [`FORWARD_SLICE`] images, encoded side by side by
     /// the threads of the current rayon pool, each slice in a single-threaded pool of its
-    /// own. candle's element-wise ops (softmax, GELU, layer norm, copies) run on one thread
-    /// and its matrix products gain little from a second one at these sizes, so slices in
-    /// parallel scale where one big forward does not (BENCHMARKS.md). The slicing does not
+    /// own. candle's matrix products gain little from a second thread at these sizes, so
+    /// slices in parallel scale where one big forward does not (BENCHMARKS.md). The slicing does not
     /// depend on the thread count, so outputs are the same bits with any number of threads.
     pub fn forward(&self, pixels: &Tensor) -> Result<ClipOutput> {
         self.forward_sliced(pixels, FORWARD_SLICE)
@@ -274,10 +303,15 @@ impl ClipVision {
     }
 
     fn forward_whole(&self, pixels: &Tensor) -> Result<ClipOutput> {
-        let states = self.model.output_hidden_states(pixels)?;
-        // output_hidden_states: every layer's output, then the pooled class token.
-        let pooled = states.last().ok_or_else(|| anyhow!("no outputs"))?.clone();
-        let last_hidden = states[states.len() - 2].clone();
+        let (last_hidden, pooled) = match &self.tower {
+            Tower::Fused(t) => t.forward(pixels)?,
+            Tower::Reference(m) => {
+                let states = m.output_hidden_states(pixels)?;
+                // output_hidden_states: every layer's output, then the pooled class token.
+                let pooled = states.last().ok_or_else(|| anyhow!("no outputs"))?.clone();
+                (states[states.len() - 2].clone(), pooled)
+            }
+        };
         let image_embeds = self.projection.forward(&pooled)?;
         Ok(ClipOutput { last_hidden, pooled, image_embeds })
     }

@@ -2,6 +2,8 @@
 
 pub mod clip;
 pub mod files;
+pub mod fused_ops;
 pub mod preprocess;
+pub mod vision_tower;
 
-pub use clip::{ClipConfig, ClipOutput, ClipVision, PatchFeatures, Weights};
+pub use clip::{ClipConfig, ClipOutput, ClipVision, Forward, PatchFeatures, Weights};
