@@ -77,7 +77,7 @@ pub fn exp(x: f32) -> f32 {
     p = p * r + 8.333_452e-3;
     p = p * r + 4.166_579_6e-2;
     p = p * r + 1.666_666_5e-1;
-    p = p * r + 5.000_000_1e-1;
+    p = p * r + 0.5; // Cephes: 5.0000001201e-1, which is 0.5 in f32
     let y = p * (r * r) + r + 1.0;
     // n ∈ [-125, 128]: scale by 2ⁿ⁻¹ (a normal float, biased exponent n + 126 ∈ [1, 254])
     // and then by 2, so that e^88.5 = 2¹²⁸ · 0.8 stays finite. Adding 2²³ puts the biased
@@ -120,6 +120,58 @@ fn softmax_row(row: &mut [f32]) {
     let inv = 1.0 / sum;
     for v in row.iter_mut() {
         *v *= inv;
+    }
+}
+
+/// Σ f(v) over a row in [`LANES`] fixed lanes, then the remainder.
+#[inline(always)]
+fn lane_sum(row: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut lanes = [0f32; LANES];
+    let mut chunks = row.chunks_exact(LANES);
+    for c in &mut chunks {
+        for (l, v) in lanes.iter_mut().zip(c) {
+            *l += f(*v);
+        }
+    }
+    lanes.iter().sum::<f32>() + chunks.remainder().iter().map(|v| f(*v)).sum::<f32>()
+}
+
+/// Layer norm over the last dimension: `(x - mean) / sqrt(var + eps) · gamma + beta`, with
+/// the variance from a second pass over the row (as PyTorch; candle's layer norm uses
+/// E[x²] - mean², which loses digits when the mean is large).
+pub struct LayerNormRows<'a> {
+    pub gamma: &'a [f32],
+    pub beta: &'a [f32],
+    pub eps: f32,
+}
+
+impl candle_core::CustomOp1 for LayerNormRows<'_> {
+    fn name(&self) -> &'static str {
+        "layer-norm-rows"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s, l, self.name())?;
+        let n = self.gamma.len();
+        if n == 0 || self.beta.len() != n || l.dims().last() != Some(&n) {
+            candle_core::bail!("{}: rows of {:?} do not match a norm of {n}", self.name(), l.dims());
+        }
+        let mut out = vec![0f32; x.len()];
+        let (gamma, beta, eps) = (self.gamma, self.beta, self.eps);
+        out.par_chunks_mut(n * ROWS_PER_TASK).zip(x.par_chunks(n * ROWS_PER_TASK)).for_each(|(out, x)| {
+            with_best_isa!((out: &mut [f32], x: &[f32], gamma: &[f32], beta: &[f32], eps: f32), {
+                let n = gamma.len();
+                for (dst, src) in out.chunks_mut(n).zip(x.chunks(n)) {
+                    let mean = lane_sum(src, |v| v) / n as f32;
+                    let var = lane_sum(src, |v| (v - mean) * (v - mean)) / n as f32;
+                    let inv = 1.0 / (var + eps).sqrt();
+                    for (((d, v), g), b) in dst.iter_mut().zip(src).zip(gamma).zip(beta) {
+                        *d = (v - mean) * inv * g + b;
+                    }
+                }
+            })
+        });
+        Ok((CpuStorage::F32(out), l.shape().clone()))
     }
 }
 

@@ -10,7 +10,8 @@
 //!   copies, and its softmax is one pass per row instead of five tensors (max, subtract,
 //!   exp, sum, divide), with an exp that vectorises;
 //! - fc1 starts from its bias and quick-GELU is one in-place pass instead of four;
-//! - out_proj and fc2 add their bias and product onto the residual stream in place.
+//! - out_proj and fc2 add their bias and product onto the residual stream in place;
+//! - layer norms are one vectorised pass per row (two-pass variance, as PyTorch).
 //!
 //! candle-transformers' layer spends about 30 % of its time on those passes and the
 //! allocations behind them (BENCHMARKS.md). None of these ops has a backward pass: the
@@ -21,17 +22,34 @@ use candle_core::{IndexOp, Module, Tensor};
 use candle_nn::VarBuilder;
 
 use super::clip::ClipConfig;
-use super::fused_ops::{AddProductAndBias, ProductPlusBias, QuickGelu, SelfAttention};
+use super::fused_ops::{AddProductAndBias, LayerNormRows, ProductPlusBias, QuickGelu, SelfAttention};
+
+/// A layer norm's gain and bias (eps 1e-5, as CLIP).
+struct Norm {
+    gamma: Vec<f32>,
+    beta: Vec<f32>,
+}
+
+impl Norm {
+    fn new(vb: VarBuilder, d: usize) -> candle_core::Result<Norm> {
+        Ok(Norm { gamma: vb.get(d, "weight")?.to_vec1()?, beta: vb.get(d, "bias")?.to_vec1()? })
+    }
+
+    /// x: (…, D) contiguous.
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        x.apply_op1_no_bwd(&LayerNormRows { gamma: &self.gamma, beta: &self.beta, eps: 1e-5 })
+    }
+}
 
 struct EncoderLayer {
-    layer_norm1: candle_nn::LayerNorm,
+    layer_norm1: Norm,
     // Weights are stored transposed, (in, out) row-major: see `fused_ops::accumulate_product`.
     /// (D, 3·D): q_proj, k_proj and v_proj side by side, so one matrix product makes all three.
     qkv_weight: Tensor,
     qkv_bias: Vec<f32>,
     out_weight: Tensor,
     out_bias: Vec<f32>,
-    layer_norm2: candle_nn::LayerNorm,
+    layer_norm2: Norm,
     fc1_weight: Tensor,
     fc1_bias: Vec<f32>,
     fc2_weight: Tensor,
@@ -47,12 +65,12 @@ impl EncoderLayer {
             b.push(attn.get(d, &format!("{p}.bias"))?);
         }
         Ok(EncoderLayer {
-            layer_norm1: candle_nn::layer_norm(d, 1e-5, vb.pp("layer_norm1"))?,
+            layer_norm1: Norm::new(vb.pp("layer_norm1"), d)?,
             qkv_weight: Tensor::cat(&w, 0)?.t()?.contiguous()?,
             qkv_bias: Tensor::cat(&b, 0)?.to_vec1()?,
             out_weight: attn.get((d, d), "out_proj.weight")?.t()?.contiguous()?,
             out_bias: attn.get(d, "out_proj.bias")?.to_vec1()?,
-            layer_norm2: candle_nn::layer_norm(d, 1e-5, vb.pp("layer_norm2"))?,
+            layer_norm2: Norm::new(vb.pp("layer_norm2"), d)?,
             fc1_weight: vb.get((f, d), "mlp.fc1.weight")?.t()?.contiguous()?,
             fc1_bias: vb.get(f, "mlp.fc1.bias")?.to_vec1()?,
             fc2_weight: vb.get((d, f), "mlp.fc2.weight")?.t()?.contiguous()?,
@@ -83,9 +101,9 @@ pub struct VisionTower {
     patch_embedding: candle_nn::Conv2d,
     class_embedding: Tensor,
     position_embedding: Tensor,
-    pre_layrnorm: candle_nn::LayerNorm,
+    pre_layrnorm: Norm,
     layers: Vec<EncoderLayer>,
-    post_layernorm: candle_nn::LayerNorm,
+    post_layernorm: Norm,
     heads: usize,
 }
 
@@ -101,9 +119,9 @@ impl VisionTower {
             patch_embedding: candle_nn::conv2d_no_bias(3, d, c.patch, conv, emb.pp("patch_embedding"))?,
             class_embedding: emb.get(d, "class_embedding")?,
             position_embedding: emb.get((tokens, d), "position_embedding.weight")?,
-            pre_layrnorm: candle_nn::layer_norm(d, 1e-5, vb.pp("pre_layrnorm"))?,
+            pre_layrnorm: Norm::new(vb.pp("pre_layrnorm"), d)?,
             layers,
-            post_layernorm: candle_nn::layer_norm(d, 1e-5, vb.pp("post_layernorm"))?,
+            post_layernorm: Norm::new(vb.pp("post_layernorm"), d)?,
             heads: c.heads,
         })
     }
