@@ -337,7 +337,8 @@ impl ClipVision {
 
 /// Images per slice of [`ClipVision::forward`]: 3 cuts a 12-view panorama into 4 slices
 /// (balanced over 1, 2 or 4 threads) of 591 token rows per matrix product, as fast per
-/// thread as one forward over the whole batch (slices of 2 are 25 % slower: BENCHMARKS.md).
+/// thread as one forward over the whole batch (BENCHMARKS.md; with the reference forward,
+/// slices of 2 were 25 % slower).
 pub const FORWARD_SLICE: usize = 3;
 
 /// L2-normalises the rows of a (B, C) tensor.
