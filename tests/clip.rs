@@ -230,6 +230,14 @@ fn sliced_forward_gives_the_same_bits_with_any_thread_count() {
     for (a, b) in one.iter().zip(&whole) {
         assert!(max_abs(a, b) <= 1e-5, "{}", max_abs(a, b));
     }
+    // One forward over the whole batch, with its products and passes shared out over 1 or
+    // 4 threads, is the same bits too.
+    let whole_in = |threads: usize| -> Vec<Vec<f32>> {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        let out = pool.install(|| enc.forward_sliced(&x, 0).unwrap());
+        [&out.last_hidden, &out.pooled, &out.image_embeds].map(|t| t.flatten_all().unwrap().to_vec1().unwrap()).into()
+    };
+    assert_eq!(whole_in(1), whole_in(4));
     assert_eq!(one[0].len(), 5 * 197 * 64);
 }
 

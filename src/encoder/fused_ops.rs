@@ -4,10 +4,12 @@
 //! matrix products add their bias (and residual) inside gemm's accumulation instead of
 //! zeroing the output and adding in separate passes, the way PyTorch's `addmm` does.
 //!
-//! Results do not depend on the thread count or the instruction set: every output element
-//! is computed by the same sequence of IEEE operations (no fused multiply-adds are
-//! introduced: Rust never contracts `a * b + c`), sums run in 16 fixed lanes, and gemm
-//! splits its work over output tiles, never over the inner dimension.
+//! Results do not depend on the thread count: the element-wise passes work per row or
+//! element with sums in 16 fixed lanes, attention works per image, and gemm shares out
+//! output tiles between threads without changing its blocking of the inner dimension. The
+//! element-wise loops give the same bits whichever instruction set they are compiled for
+//! (Rust never contracts `a * b + c` into a fused multiply-add); gemm's products do not:
+//! it picks its kernels and blocking from the CPU, so bits can differ across CPU models.
 
 use candle_core::{CpuStorage, Layout, Shape};
 use rayon::prelude::*;
@@ -287,6 +289,9 @@ impl candle_core::InplaceOp3 for AddProductAndBias<'_> {
         if k != k2 || m != m2 || n != n2 || self.bias.len() != n {
             candle_core::bail!("{}: ({m2}, {n2}) += ({m}, {k}) · ({k2}, {n})", self.name());
         }
+        if n == 0 {
+            candle_core::bail!("{}: empty rows", self.name());
+        }
         let x = f32_slice_mut(s, l, self.name())?;
         let bias = self.bias;
         x.par_chunks_mut(n * ROWS_PER_TASK).for_each(|rows| {
@@ -322,7 +327,7 @@ impl candle_core::CustomOp1 for SelfAttention {
         let (t, h) = (self.tokens, self.heads);
         let qkv = f32_slice(s, l, self.name())?;
         let (rows, d3) = l.shape().dims2()?;
-        if t == 0 || d3 % (3 * h) != 0 || rows % t != 0 {
+        if t == 0 || h == 0 || d3 == 0 || d3 % (3 * h) != 0 || rows % t != 0 {
             candle_core::bail!("{}: ({rows}, {d3}) rows are not images of {t} tokens and {h} heads", self.name());
         }
         let (d, hd) = (d3 / 3, d3 / 3 / h);
