@@ -2,7 +2,7 @@
 //! (tools/clip_golden.py): a tiny random CLIPVisionModelWithProjection with every tensor
 //! perturbed, and CLIPImageProcessor on three images of different sizes and aspect ratios.
 
-use unitedvln::encoder::clip::{check_weights, l2_normalise};
+use unitedvln::encoder::clip::{check_weights, l2_normalise, FORWARD_SLICE};
 use unitedvln::encoder::preprocess::clip_preprocess;
 use unitedvln::encoder::{ClipConfig, ClipVision, Forward, PatchFeatures, Weights};
 
@@ -214,30 +214,23 @@ fn embed_cli_matches_transformers_on_a_raw_batch() {
 fn sliced_forward_gives_the_same_bits_with_any_thread_count() {
     let enc = ClipVision::load(&Weights::Random(5), &tiny()).unwrap();
     let x = enc.batch(input_batch(5, 224), 5).unwrap();
-    let run = |threads: usize| -> Vec<Vec<f32>> {
+    // slice: FORWARD_SLICE is what forward() does; 0 is one forward over the whole batch.
+    let run = |threads: usize, slice: usize| -> Vec<Vec<f32>> {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-        let out = pool.install(|| enc.forward(&x).unwrap());
+        let out = pool.install(|| enc.forward_sliced(&x, slice).unwrap());
         [&out.last_hidden, &out.pooled, &out.image_embeds].map(|t| t.flatten_all().unwrap().to_vec1().unwrap()).into()
     };
-    let one = run(1);
-    assert_eq!(one, run(2));
-    assert_eq!(one, run(3));
+    let one = run(1, FORWARD_SLICE);
+    assert_eq!(one, run(2, FORWARD_SLICE));
+    assert_eq!(one, run(3, FORWARD_SLICE));
     // And it is the same model as one forward over the whole batch (up to rounding).
-    let whole = enc.forward_sliced(&x, 0).unwrap();
-    let whole: Vec<Vec<f32>> = [&whole.last_hidden, &whole.pooled, &whole.image_embeds]
-        .map(|t| t.flatten_all().unwrap().to_vec1().unwrap())
-        .into();
+    let whole = run(1, 0);
     for (a, b) in one.iter().zip(&whole) {
         assert!(max_abs(a, b) <= 1e-5, "{}", max_abs(a, b));
     }
     // One forward over the whole batch, with its products and passes shared out over 1 or
     // 4 threads, is the same bits too.
-    let whole_in = |threads: usize| -> Vec<Vec<f32>> {
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-        let out = pool.install(|| enc.forward_sliced(&x, 0).unwrap());
-        [&out.last_hidden, &out.pooled, &out.image_embeds].map(|t| t.flatten_all().unwrap().to_vec1().unwrap()).into()
-    };
-    assert_eq!(whole_in(1), whole_in(4));
+    assert_eq!(whole, run(4, 0));
     assert_eq!(one[0].len(), 5 * 197 * 64);
 }
 
@@ -277,10 +270,15 @@ fn fused_forward_matches_candle_transformers() {
         let reference = ClipVision::load_with(&weights, &cfg, Forward::Reference).unwrap();
         let x = fused.batch(input_batch(n, cfg.image), n).unwrap();
         let (a, b) = (fused.forward(&x).unwrap(), reference.forward(&x).unwrap());
+        let (pa, pb) = (
+            fused.patch_grid(&a, PatchFeatures::Projected).unwrap(),
+            reference.patch_grid(&b, PatchFeatures::Projected).unwrap(),
+        );
         for (name, ta, tb) in [
             ("last_hidden", &a.last_hidden, &b.last_hidden),
             ("pooled", &a.pooled, &b.pooled),
             ("image_embeds", &a.image_embeds, &b.image_embeds),
+            ("projected patch grid", &pa, &pb),
         ] {
             assert_eq!(ta.dims(), tb.dims(), "{name}");
             let (va, vb): (Vec<f32>, Vec<f32>) =

@@ -12,12 +12,12 @@ use candle_core::{DType, Device, IndexOp, Tensor, D};
 use candle_nn::{Module, VarBuilder};
 use candle_transformers::models::clip::text_model::Activation;
 use candle_transformers::models::clip::vision_model::{ClipVisionConfig, ClipVisionTransformer};
-
-use super::vision_tower::VisionTower;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
+
+use super::vision_tower::VisionTower;
 
 /// Architecture of the vision tower.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -145,8 +145,7 @@ pub struct ClipOutput {
 }
 
 /// Which implementation of the vision tower runs (`unitedvln embed --forward`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "snake_case")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum Forward {
     /// Fused element-wise passes ([`super::vision_tower::VisionTower`]); the default.
     #[default]
@@ -157,13 +156,24 @@ pub enum Forward {
 
 enum Tower {
     Fused(VisionTower),
-    Reference(ClipVisionTransformer),
+    /// candle-transformers' model keeps its post-layernorm private; the projected patch grid
+    /// needs it, so it is loaded a second time beside the model.
+    Reference(ClipVisionTransformer, candle_nn::LayerNorm),
+}
+
+impl Tower {
+    /// CLIP's post-layernorm over the last dimension, the same one the pooled output used.
+    fn post_layernorm(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(match self {
+            Tower::Fused(t) => t.post_layernorm(x)?,
+            Tower::Reference(_, ln) => ln.forward(x)?,
+        })
+    }
 }
 
 pub struct ClipVision {
     pub config: ClipConfig,
     tower: Tower,
-    post_layernorm: candle_nn::LayerNorm,
     projection: candle_nn::Linear,
     pub device: Device,
 }
@@ -234,13 +244,13 @@ impl ClipVision {
         };
         let tower = match forward {
             Forward::Fused => Tower::Fused(VisionTower::new(vb.pp("vision_model"), config)?),
-            Forward::Reference => {
-                Tower::Reference(ClipVisionTransformer::new(vb.pp("vision_model"), &config.vision())?)
-            }
+            Forward::Reference => Tower::Reference(
+                ClipVisionTransformer::new(vb.pp("vision_model"), &config.vision())?,
+                candle_nn::layer_norm(config.hidden, 1e-5, vb.pp("vision_model.post_layernorm"))?,
+            ),
         };
-        let post_layernorm = candle_nn::layer_norm(config.hidden, 1e-5, vb.pp("vision_model.post_layernorm"))?;
         let projection = candle_nn::linear_no_bias(config.hidden, config.projection, vb.pp("visual_projection"))?;
-        Ok(ClipVision { config: config.clone(), tower, post_layernorm, projection, device })
+        Ok(ClipVision { config: config.clone(), tower, projection, device })
     }
 
     /// Runs a normalised (B, 3, image, image) batch.
@@ -305,7 +315,7 @@ impl ClipVision {
     fn forward_whole(&self, pixels: &Tensor) -> Result<ClipOutput> {
         let (last_hidden, pooled) = match &self.tower {
             Tower::Fused(t) => t.forward(pixels)?,
-            Tower::Reference(m) => {
+            Tower::Reference(m, _) => {
                 let states = m.output_hidden_states(pixels)?;
                 // output_hidden_states: every layer's output, then the pooled class token.
                 let pooled = states.last().ok_or_else(|| anyhow!("no outputs"))?.clone();
@@ -322,7 +332,7 @@ impl ClipVision {
         let tokens = out.last_hidden.i((.., 1.., ..))?;
         let feats = match kind {
             PatchFeatures::Hidden => tokens,
-            PatchFeatures::Projected => self.projection.forward(&self.post_layernorm.forward(&tokens)?)?,
+            PatchFeatures::Projected => self.projection.forward(&self.tower.post_layernorm(&tokens)?)?,
         };
         let (b, _, c) = feats.dims3()?;
         Ok(feats.reshape((b, g, g, c))?)

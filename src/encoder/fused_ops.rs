@@ -105,21 +105,10 @@ fn row_max(row: &[f32]) -> f32 {
 #[inline(always)]
 fn softmax_row(row: &mut [f32]) {
     let max = row_max(row);
-    let mut lanes = [0f32; LANES];
-    let mut chunks = row.chunks_exact_mut(LANES);
-    for c in &mut chunks {
-        for (l, v) in lanes.iter_mut().zip(c.iter_mut()) {
-            *v = exp(*v - max);
-            *l += *v;
-        }
-    }
-    let mut sum = 0f32;
-    for v in chunks.into_remainder() {
+    for v in row.iter_mut() {
         *v = exp(*v - max);
-        sum += *v;
     }
-    let sum = lanes.iter().sum::<f32>() + sum;
-    let inv = 1.0 / sum;
+    let inv = 1.0 / lane_sum(row, |v| v);
     for v in row.iter_mut() {
         *v *= inv;
     }

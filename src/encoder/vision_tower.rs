@@ -140,7 +140,12 @@ impl VisionTower {
             layer.forward(&x, tokens, self.heads)?;
         }
         let last = x.reshape((b, tokens, d))?;
-        let pooled = self.post_layernorm.forward(&last.i((.., 0, ..))?.contiguous()?)?;
+        let pooled = self.post_layernorm(&last.i((.., 0, ..))?)?;
         Ok((last, pooled))
+    }
+
+    /// The post-layernorm over the last dimension of any (…, D) tensor.
+    pub fn post_layernorm(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.post_layernorm.forward(&x.contiguous()?)
     }
 }
