@@ -24,9 +24,12 @@ struct RunArgs {
     /// Output root (overrides pipeline.out).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Redo parts even when they are up to date.
+    /// Redo parts even when they are up to date (and rebuild a dataset written with another shard count).
     #[arg(long)]
     force: bool,
+    /// Check the sha256 of every finished part before skipping it; a damaged part is redone.
+    #[arg(long)]
+    verify: bool,
     /// Run one shard only, as i/n with 0 <= i < n (what a cluster array task calls).
     #[arg(long, env = "UNITEDVLN_SHARD")]
     shard: Option<String>,
@@ -81,15 +84,15 @@ enum Command {
         #[arg(long, value_enum, default_value = "auto")]
         device: DeviceChoice,
     },
-    /// CLIP embeddings of PNG images (or a normalised NCHW .npy batch) → an embeddings Parquet.
+    /// CLIP embeddings of PNG or JPEG images (or a normalised NCHW .npy batch) → an embeddings Parquet.
     Embed {
         /// model.safetensors (Hugging Face names) or random:SEED.
         #[arg(long, env = "UNITEDVLN_CLIP_WEIGHTS")]
         weights: String,
-        /// Model size: a JSON object like {"hidden": 768, "intermediate": 3072, "layers": 12, "heads": 12, "patch": 16, "image": 224, "projection": 512} (default ViT-B/16).
+        /// Model size: a Hugging Face config.json, or a JSON object like {"hidden": 768, "intermediate": 3072, "layers": 12, "heads": 12, "patch": 16, "image": 224, "projection": 512}. Default: the config.json beside the weights, else ViT-B/16.
         #[arg(long)]
         config: Option<String>,
-        /// PNG files or directories of them.
+        /// PNG or JPEG files, or directories of them (RGBA is composited onto white, as CLIPImageProcessor does).
         #[arg(long, num_args = 1..)]
         images: Vec<PathBuf>,
         /// An already-normalised (B, 3, 224, 224) float32 .npy batch instead of images.
@@ -116,6 +119,17 @@ enum Command {
         /// Views of each kind (best, worst) in the gallery.
         #[arg(long, default_value_t = 8)]
         gallery_views: usize,
+        /// Report over the parts there are even when the quality dataset is incomplete.
+        #[arg(long)]
+        allow_incomplete: bool,
+    },
+    /// Check every part of an output root (or of the named datasets) against its manifest:
+    /// all parts present, sizes and sha256 match. Exits non-zero on any mismatch.
+    Verify {
+        /// An output root, or one dataset directory.
+        root: PathBuf,
+        /// Only these datasets of the root (default: all).
+        datasets: Vec<String>,
     },
     /// Stage `encode`: CLIP patch features placed at their depth (trajectories → feature_cloud).
     Encode(RunArgs),
@@ -126,8 +140,11 @@ enum Command {
         #[command(subcommand)]
         action: SchemaAction,
     },
-    /// Row counts, schema and sizes of a dataset directory (or of every dataset under a root).
-    Inspect { dir: PathBuf },
+    /// Row counts, schema, sizes and completeness of a dataset directory, a part file, or every dataset under a root.
+    Inspect {
+        /// An output root, a dataset directory or one Parquet file.
+        path: PathBuf,
+    },
 }
 
 #[derive(Subcommand)]
@@ -172,7 +189,7 @@ fn run(args: &RunArgs, only: Option<StageName>) -> Result<()> {
     }
     let root = args.out.clone().unwrap_or_else(|| cfg.pipeline.out.clone());
     let shard = args.shard.as_deref().map(pipeline::parse_shard).transpose()?;
-    let opts = RunOptions { force: args.force, shard };
+    let opts = RunOptions { force: args.force, shard, verify: args.verify };
     tracing::info!("pipeline {} → {} ({} threads)", cfg.pipeline.name, root.display(), rayon::current_num_threads());
     match only {
         Some(name) => {
@@ -200,7 +217,7 @@ fn validate(paths: &[PathBuf], dataset_name: Option<&str>) -> Result<()> {
     for f in &files {
         let name = match dataset_name {
             Some(n) => n.to_string(),
-            None => dataset_of(f)?,
+            None => unitedvln::inspect::dataset_of(f)?,
         };
         dataset::validate_part(f, dataset::spec(&name)?)?;
         println!("{}: ok ({name} schema v{})", f.display(), dataset::spec(&name)?.version);
@@ -254,17 +271,24 @@ fn embed(
     out: &Path,
 ) -> Result<()> {
     use unitedvln::encoder::{files, ClipConfig, ClipVision, PatchFeatures, Weights};
-    let cfg: ClipConfig = match config {
-        Some(c) => serde_json::from_str(c).map_err(|e| anyhow::anyhow!("--config: {e}"))?,
-        None => ClipConfig::default(),
-    };
+    let w = Weights::parse(weights)?;
+    let (cfg, source) = ClipConfig::resolve(config, &w)?;
+    tracing::info!(
+        "CLIP model size from {source}: hidden {}, {} layers, {} heads, patch {}, image {}, projection {}",
+        cfg.hidden,
+        cfg.layers,
+        cfg.heads,
+        cfg.patch,
+        cfg.image,
+        cfg.projection
+    );
     let kind = match patch_grid {
         None => None,
         Some("hidden") => Some(PatchFeatures::Hidden),
         Some("projected") => Some(PatchFeatures::Projected),
         Some(other) => bail!("--patch-grid: '{other}' is not hidden or projected"),
     };
-    let enc = ClipVision::load_with(&Weights::parse(weights)?, &cfg, forward)?;
+    let enc = ClipVision::load_with(&w, &cfg, forward)?;
     let (names, batch) = match (raw_npy, images.is_empty()) {
         (Some(p), true) => files::load_npy(&enc, p)?,
         (None, false) => files::load_images(&enc, &files::image_files(images)?)?,
@@ -275,24 +299,12 @@ fn embed(
     Ok(())
 }
 
-/// The dataset a file belongs to: its metadata, else its directory name.
-fn dataset_of(f: &Path) -> Result<String> {
-    let file = std::fs::File::open(f).with_context(|| format!("opening {}", f.display()))?;
-    let b = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
-        .with_context(|| format!("{}: not a readable Parquet file", f.display()))?;
-    if let Some(n) = b.schema().metadata().get(dataset::schema::META_DATASET) {
-        return Ok(n.clone());
-    }
-    let dir = f.parent().and_then(|p| p.file_name()).map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
-    if dataset::spec(&dir).is_ok() {
-        return Ok(dir);
-    }
-    bail!("{}: cannot tell which dataset it belongs to; pass --dataset", f.display())
-}
-
 fn main() -> ExitCode {
     let cli = Cli::parse();
     init_logging();
+    if let Err(e) = unitedvln::dataset::temporary::exit_on_signals() {
+        tracing::warn!("cannot watch for SIGTERM/SIGINT ({e}); a killed run may leave temporaries, which the next run removes");
+    }
     let result = match &cli.command {
         Command::Run(a) => run(a, None),
         Command::Episodes(a) => run(a, Some(StageName::Episodes)),
@@ -320,17 +332,24 @@ fn main() -> ExitCode {
         Command::Embed { weights, config, images, raw_npy, patch_grid, forward, out } => {
             embed(weights, config.as_deref(), images, raw_npy.as_deref(), patch_grid.as_deref(), *forward, out)
         }
-        Command::Report { root, worst, gallery, gallery_views } => {
-            unitedvln::report::report(root, *worst).and_then(|text| {
+        Command::Report { root, worst, gallery, gallery_views, allow_incomplete } => {
+            unitedvln::report::report(root, *worst, *allow_incomplete).and_then(|text| {
                 print!("{text}");
                 if let Some(dir) = gallery {
-                    let files = unitedvln::report::gallery(root, dir, *gallery_views)?;
+                    let files = unitedvln::report::gallery(root, dir, *gallery_views, *allow_incomplete)?;
                     println!("gallery: {} files in {} (open index.html)", files.len(), dir.display());
                 }
                 Ok(())
             })
         }
-        Command::Inspect { dir } => unitedvln::inspect::inspect(dir).map(|r| print!("{r}")),
+        Command::Inspect { path } => unitedvln::inspect::inspect(path).map(|r| print!("{r}")),
+        Command::Verify { root, datasets } => unitedvln::pipeline::integrity::verify(root, datasets).and_then(|(text, ok)| {
+            print!("{text}");
+            if !ok {
+                bail!("verify: {} does not match its manifests (see above)", root.display());
+            }
+            Ok(())
+        }),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

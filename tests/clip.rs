@@ -147,7 +147,7 @@ fn a_missing_or_misshapen_tensor_is_named() {
     let p = dir.path().join("shape.safetensors");
     safetensors::save(&tensors, &p).unwrap();
     let err = check_weights(&p, &tiny()).unwrap_err().to_string();
-    assert!(err.contains("class_embedding") && err.contains("[63]"), "{err}");
+    assert!(err.contains("class_embedding") && err.contains("shape (63), the configured model wants (64)"), "{err}");
 }
 
 #[test]
@@ -196,7 +196,7 @@ fn embed_cli_matches_transformers_on_a_raw_batch() {
             .unwrap()
             .map(|b| b.unwrap())
             .collect();
-        let emb = b[0].column_by_name("image_embeds").unwrap().as_any().downcast_ref::<FixedSizeListArray>().unwrap();
+        let emb = b[0].column_by_name("embedding").unwrap().as_any().downcast_ref::<FixedSizeListArray>().unwrap();
         let got = emb.values().as_any().downcast_ref::<Float32Array>().unwrap().values().to_vec();
         // transformers' image_embeds, normalised.
         let gold = f32s(&format!("{DIR}/outputs.bin"));

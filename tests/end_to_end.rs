@@ -118,6 +118,14 @@ fn a_bad_row_fails_naming_file_and_row_with_no_partial_output() {
         w.write(&RecordBatch::try_new(schema.clone(), cols).unwrap()).unwrap();
     }
     w.close().unwrap();
+    // The manifest describes the new file (as if a tool had written both), so the integrity
+    // check passes and the row check is what stops the stage.
+    let mpath = Manifest::path(&o.join("trajectories"));
+    let mut m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&mpath).unwrap()).unwrap();
+    let e = &mut m["parts"]["part-00000-of-00001.parquet"];
+    e["bytes"] = std::fs::metadata(&part).unwrap().len().into();
+    e["sha256"] = unitedvln::dataset::io::sha256_file(&part).unwrap().into();
+    std::fs::write(&mpath, serde_json::to_string_pretty(&m).unwrap()).unwrap();
 
     let full = common::write_pipeline(dir.path(), "tiny.toml", common::TINY);
     let out = common::unitedvln(&["project", full.to_str().unwrap(), "--out", o.to_str().unwrap()]);

@@ -156,7 +156,7 @@ fn splat_cli_renders_given_cameras() {
     let b: Vec<_> =
         open_part(&sdir.join("splat.parquet"), spec("splat_views").unwrap(), 16).unwrap().map(|b| b.unwrap()).collect();
     use arrow::array::{Array, Float32Array, ListArray};
-    let colour = b[0].column_by_name("colour").unwrap().as_any().downcast_ref::<ListArray>().unwrap().value(0);
+    let colour = b[0].column_by_name("rgb").unwrap().as_any().downcast_ref::<ListArray>().unwrap().value(0);
     let colour = colour.as_any().downcast_ref::<Float32Array>().unwrap();
     assert_eq!(colour.values().to_vec(), want.colour);
 

@@ -15,6 +15,7 @@ use parquet::file::properties::WriterProperties;
 use sha2::{Digest, Sha256};
 
 use super::schema::DatasetSpec;
+use super::temporary;
 
 /// What a finished part is.
 #[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -25,23 +26,23 @@ pub struct PartInfo {
 }
 
 /// Writes a file through a temporary sibling and a rename, so readers never see a partial
-/// file and a killed run leaves only a `.tmp` that the next run overwrites.
+/// file. Stale temporaries of the same file (killed runs) are removed first; a terminating
+/// signal removes this one.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = tmp_path(path);
-    {
+    temporary::remove_stale(path);
+    let tmp = temporary::path_for(path);
+    temporary::register(&tmp);
+    let written = (|| -> Result<()> {
         let mut f = File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
         f.write_all(bytes).with_context(|| format!("writing {}", tmp.display()))?;
-        f.sync_all()?;
+        f.sync_all().with_context(|| format!("syncing {}", tmp.display()))?;
+        std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+    })();
+    if written.is_err() {
+        let _ = std::fs::remove_file(&tmp);
     }
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
-    Ok(())
-}
-
-/// `.NAME.<pid>.tmp` beside the target: the leading dot keeps pyarrow, polars globs and
-/// duckdb globs over `*.parquet` from ever picking it up.
-fn tmp_path(path: &Path) -> PathBuf {
-    let name = path.file_name().unwrap_or_default().to_string_lossy();
-    path.with_file_name(format!(".{name}.{}.tmp", std::process::id()))
+    temporary::unregister(&tmp);
+    written
 }
 
 pub fn sha256_file(path: &Path) -> Result<String> {
@@ -78,8 +79,16 @@ impl PartWriter {
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         }
-        let tmp = tmp_path(path);
-        let file = File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        temporary::remove_stale(path);
+        let tmp = temporary::path_for(path);
+        temporary::register(&tmp);
+        let file = match File::create(&tmp) {
+            Ok(f) => f,
+            Err(e) => {
+                temporary::unregister(&tmp);
+                return Err(e).with_context(|| format!("creating {}", tmp.display()));
+            }
+        };
         let schema = spec.arrow_schema_sized(sizes);
         if schema
             .fields()
@@ -123,16 +132,24 @@ impl PartWriter {
     /// Closes, syncs and renames into place.
     pub fn finish(mut self) -> Result<PartInfo> {
         let writer = self.writer.take().expect("writer open");
-        let mut inner = writer.into_inner().with_context(|| format!("closing {}", self.tmp.display()))?;
-        inner.flush()?;
-        let file = inner.into_inner().map_err(|e| anyhow!("flushing {}: {}", self.tmp.display(), e.error()))?;
-        file.sync_all()?;
-        drop(file);
-        let sha256 = sha256_file(&self.tmp)?;
-        let bytes = std::fs::metadata(&self.tmp)?.len();
-        std::fs::rename(&self.tmp, &self.path)
-            .with_context(|| format!("renaming {} to {}", self.tmp.display(), self.path.display()))?;
-        Ok(PartInfo { rows: self.rows, bytes, sha256 })
+        let (tmp, path) = (self.tmp.clone(), self.path.clone());
+        let done = (|| -> Result<PartInfo> {
+            let mut inner = writer.into_inner().with_context(|| format!("closing {}", tmp.display()))?;
+            inner.flush().with_context(|| format!("writing {}", tmp.display()))?;
+            let file = inner.into_inner().map_err(|e| anyhow!("flushing {}: {}", tmp.display(), e.error()))?;
+            file.sync_all().with_context(|| format!("syncing {}", tmp.display()))?;
+            drop(file);
+            let sha256 = sha256_file(&tmp)?;
+            let bytes = std::fs::metadata(&tmp)?.len();
+            std::fs::rename(&tmp, &path)
+                .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+            Ok(PartInfo { rows: self.rows, bytes, sha256 })
+        })();
+        if done.is_err() {
+            let _ = std::fs::remove_file(&tmp);
+        }
+        temporary::unregister(&tmp);
+        done
     }
 }
 
@@ -142,17 +159,41 @@ impl Drop for PartWriter {
             // Not finished (an error on the way): leave nothing behind.
             self.writer.take();
             let _ = std::fs::remove_file(&self.tmp);
+            temporary::unregister(&self.tmp);
         }
     }
 }
 
 /// Opens a part after checking its schema against the spec; errors name the file.
-pub fn open_part(path: &Path, spec: &DatasetSpec, batch_rows: usize) -> Result<ParquetRecordBatchReader> {
+pub fn open_part(path: &Path, spec: &DatasetSpec, batch_rows: usize) -> Result<PartReader> {
     let file = File::open(path).with_context(|| format!("opening {}", path.display()))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file)
         .with_context(|| format!("{}: not a readable Parquet file", path.display()))?;
     spec.check(builder.schema(), &path.display().to_string())?;
-    Ok(builder.with_batch_size(batch_rows.max(1)).build()?)
+    let inner = builder.with_batch_size(batch_rows.max(1)).build()?;
+    Ok(PartReader { inner, path: path.to_path_buf(), row: 0 })
+}
+
+/// The record batches of a part; a failure while decoding (a damaged page, a codec) names
+/// the file and the first row of the batch.
+pub struct PartReader {
+    inner: ParquetRecordBatchReader,
+    path: PathBuf,
+    row: u64,
+}
+
+impl Iterator for PartReader {
+    type Item = Result<RecordBatch>;
+
+    fn next(&mut self) -> Option<Result<RecordBatch>> {
+        Some(match self.inner.next()? {
+            Ok(b) => {
+                self.row += b.num_rows() as u64;
+                Ok(b)
+            }
+            Err(e) => Err(anyhow!("{}: reading rows from {}: {e}", self.path.display(), self.row)),
+        })
+    }
 }
 
 /// Checks a part's schema without reading its rows.

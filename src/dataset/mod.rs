@@ -3,6 +3,7 @@
 pub mod arrays;
 pub mod io;
 pub mod schema;
+pub mod temporary;
 pub mod trajectories;
 
 pub use io::{column, open_part, read_part, validate_part, write_atomic, PartInfo, PartWriter};

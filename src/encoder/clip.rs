@@ -206,18 +206,89 @@ pub fn check_weights(path: &Path, config: &ClipConfig) -> Result<()> {
     // SAFETY: the file is only read; mapping it is how candle loads safetensors.
     let st = unsafe { candle_core::safetensors::MmapedSafetensors::new(path) }
         .map_err(|e| anyhow!("{}: not a readable safetensors file: {e}", path.display()))?;
+    let hint = "the model size comes from [encoder.model] in a pipeline, and for embed from --config or a \
+                config.json beside the weights (default ViT-B/16)";
     for (name, shape) in config.tensor_shapes() {
-        let t =
-            st.get(&name).map_err(|_| anyhow!("{}: missing tensor '{name}' (want shape {shape:?})", path.display()))?;
+        let t = st.get(&name).map_err(|_| {
+            anyhow!("{}: missing tensor '{name}' (want shape {}); {hint}", path.display(), shape_text(&shape))
+        })?;
         if t.shape() != shape.as_slice() {
             bail!(
-                "{}: tensor '{name}' has shape {:?}, the configured model wants {shape:?}",
+                "{}: tensor '{name}' has shape {}, the configured model wants {}; {hint}",
                 path.display(),
-                t.shape()
+                shape_text(t.shape()),
+                shape_text(&shape)
             );
         }
     }
     Ok(())
+}
+
+/// (768, 3, 16, 16).
+fn shape_text(shape: &[usize]) -> String {
+    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
+    format!("({})", dims.join(", "))
+}
+
+impl ClipConfig {
+    /// The vision tower's size from a Hugging Face `config.json` (CLIPModel, with
+    /// `vision_config` and a top-level `projection_dim`, or CLIPVisionModelWithProjection).
+    /// Keys the file leaves out take transformers' CLIPVisionConfig defaults, as there.
+    pub fn from_hf_json(text: &str, origin: &str) -> Result<ClipConfig> {
+        let v: serde_json::Value =
+            serde_json::from_str(text).map_err(|e| anyhow!("{origin}: not valid JSON: {e}"))?;
+        let vision = v.get("vision_config").unwrap_or(&v);
+        let get = |key: &str, default: usize| -> Result<usize> {
+            match vision.get(key).or_else(|| v.get(key)) {
+                None => Ok(default),
+                Some(x) => x
+                    .as_u64()
+                    .map(|n| n as usize)
+                    .ok_or_else(|| anyhow!("{origin}: {key} is not a whole number")),
+            }
+        };
+        if let Some(act) = vision.get("hidden_act").and_then(|a| a.as_str()) {
+            if act != "quick_gelu" {
+                bail!("{origin}: hidden_act is {act}; this encoder implements CLIP's quick_gelu");
+            }
+        }
+        Ok(ClipConfig {
+            hidden: get("hidden_size", 768)?,
+            intermediate: get("intermediate_size", 3072)?,
+            layers: get("num_hidden_layers", 12)?,
+            heads: get("num_attention_heads", 12)?,
+            patch: get("patch_size", 32)?,
+            image: get("image_size", 224)?,
+            projection: get("projection_dim", 512)?,
+        })
+    }
+
+    /// `embed`'s model size: `--config` (a JSON object in our names, or the path of a
+    /// Hugging Face config.json), else a config.json beside the weights file, else ViT-B/16.
+    /// Returns the config and where it came from.
+    pub fn resolve(arg: Option<&str>, weights: &Weights) -> Result<(ClipConfig, String)> {
+        if let Some(a) = arg {
+            let t = a.trim_start();
+            if t.starts_with('{') {
+                if let Ok(c) = serde_json::from_str::<ClipConfig>(t) {
+                    return Ok((c, "--config".to_string()));
+                }
+                return Ok((Self::from_hf_json(t, "--config")?, "--config".to_string()));
+            }
+            let p = Path::new(a);
+            let text = std::fs::read_to_string(p).with_context(|| format!("--config: reading {}", p.display()))?;
+            return Ok((Self::from_hf_json(&text, &p.display().to_string())?, p.display().to_string()));
+        }
+        if let Weights::File(w) = weights {
+            let beside = w.with_file_name("config.json");
+            if beside.is_file() {
+                let text =
+                    std::fs::read_to_string(&beside).with_context(|| format!("reading {}", beside.display()))?;
+                return Ok((Self::from_hf_json(&text, &beside.display().to_string())?, beside.display().to_string()));
+            }
+        }
+        Ok((ClipConfig::default(), "the ViT-B/16 default".to_string()))
+    }
 }
 
 impl ClipVision {

@@ -1,4 +1,4 @@
-//! `unitedvln embed`: PNG files or an already-normalised NCHW .npy batch in, an
+//! `unitedvln embed`: PNG or JPEG files or an already-normalised NCHW .npy batch in, an
 //! `embeddings` Parquet out, so the encoder can be checked against any CLIP implementation.
 
 use std::path::{Path, PathBuf};
@@ -14,7 +14,27 @@ use super::{ClipVision, PatchFeatures};
 use crate::dataset::arrays::{fixed_size_list, list, spec_type};
 use crate::dataset::{self, PartWriter};
 
-/// Decodes an 8-bit RGB or RGBA PNG to RGB.
+/// Pillow's `Image.alpha_composite` of one RGBA pixel over opaque white, which is what
+/// transformers' CLIPImageProcessor does to every image that is not RGB (`convert_to_rgb`):
+/// the same integer arithmetic (7 extra bits, rounded divisions by 255), so the bytes match.
+pub fn composite_on_white(r: u8, g: u8, b: u8, a: u8) -> [u8; 3] {
+    if a == 0 {
+        return [255, 255, 255];
+    }
+    const PRECISION_BITS: u32 = 7;
+    let a = a as u32;
+    let blend = 255 * (255 - a);
+    let outa255 = a * 255 + blend;
+    let coef1 = a * 255 * 255 * (1 << PRECISION_BITS) / outa255;
+    let coef2 = 255 * (1 << PRECISION_BITS) - coef1;
+    let div255 = |v: u32| ((v >> 8) + v) >> 8;
+    let mix = |c: u8| (div255(c as u32 * coef1 + 255 * coef2 + (0x80 << PRECISION_BITS)) >> PRECISION_BITS) as u8;
+    [mix(r), mix(g), mix(b)]
+}
+
+/// Decodes an 8-bit PNG to RGB. Images with alpha (RGBA, grey + alpha, palettes with
+/// transparency) are composited onto white as CLIPImageProcessor does; dropping alpha would
+/// keep the colours under transparent pixels, which transformers never sees.
 pub fn read_png(path: &Path) -> Result<(Vec<u8>, usize, usize)> {
     let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
     let mut decoder = png::Decoder::new(std::io::BufReader::new(file));
@@ -25,15 +45,52 @@ pub fn read_png(path: &Path) -> Result<(Vec<u8>, usize, usize)> {
     let (w, h) = (info.width as usize, info.height as usize);
     let rgb = match info.color_type {
         png::ColorType::Rgb => buf[..w * h * 3].to_vec(),
-        png::ColorType::Rgba => buf[..w * h * 4].chunks(4).flat_map(|p| [p[0], p[1], p[2]]).collect(),
+        png::ColorType::Rgba => {
+            buf[..w * h * 4].chunks(4).flat_map(|p| composite_on_white(p[0], p[1], p[2], p[3])).collect()
+        }
         png::ColorType::Grayscale => buf[..w * h].iter().flat_map(|&g| [g, g, g]).collect(),
-        png::ColorType::GrayscaleAlpha => buf[..w * h * 2].chunks(2).flat_map(|p| [p[0], p[0], p[0]]).collect(),
-        other => bail!("{}: unsupported PNG colour type {other:?}", path.display()),
+        png::ColorType::GrayscaleAlpha => {
+            buf[..w * h * 2].chunks(2).flat_map(|p| composite_on_white(p[0], p[0], p[0], p[1])).collect()
+        }
+        png::ColorType::Indexed => bail!("{}: palette PNG left unexpanded", path.display()),
     };
     Ok((rgb, w, h))
 }
 
-/// The PNG files named, or those in the directories named (sorted by name).
+/// Decodes a baseline or progressive JPEG to RGB (greyscale and CMYK converted).
+pub fn read_jpeg(path: &Path) -> Result<(Vec<u8>, usize, usize)> {
+    use zune_core::colorspace::ColorSpace;
+    use zune_core::options::DecoderOptions;
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let options = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
+    let mut decoder = zune_jpeg::JpegDecoder::new_with_options(zune_core::bytestream::ZCursor::new(&bytes), options);
+    let rgb = decoder.decode().map_err(|e| anyhow!("{}: not a readable JPEG: {e}", path.display()))?;
+    let info = decoder.info().ok_or_else(|| anyhow!("{}: JPEG without a frame header", path.display()))?;
+    let (w, h) = (info.width as usize, info.height as usize);
+    if rgb.len() != w * h * 3 {
+        bail!("{}: decoded {} bytes for a {w}x{h} RGB image", path.display(), rgb.len());
+    }
+    Ok((rgb, w, h))
+}
+
+/// PNG or JPEG, told apart by their first bytes (not the file name).
+pub fn read_image(path: &Path) -> Result<(Vec<u8>, usize, usize)> {
+    let mut head = [0u8; 8];
+    let n = std::io::Read::read(&mut std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?, &mut head)
+        .with_context(|| format!("reading {}", path.display()))?;
+    match &head[..n] {
+        [0x89, b'P', b'N', b'G', ..] => read_png(path),
+        [0xFF, 0xD8, 0xFF, ..] => read_jpeg(path),
+        _ => bail!("{}: neither a PNG nor a JPEG", path.display()),
+    }
+}
+
+/// Whether a file name is one `embed` picks up from a directory.
+fn is_image_name(f: &Path) -> bool {
+    f.extension().is_some_and(|x| ["png", "jpg", "jpeg"].iter().any(|e| x.eq_ignore_ascii_case(e)))
+}
+
+/// The image files named, or the PNG and JPEG files in the directories named (sorted by name).
 pub fn image_files(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
     let mut out = Vec::new();
     for p in inputs {
@@ -41,7 +98,7 @@ pub fn image_files(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
             let mut files: Vec<PathBuf> = std::fs::read_dir(p)
                 .with_context(|| format!("reading {}", p.display()))?
                 .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|f| f.extension().is_some_and(|x| x.eq_ignore_ascii_case("png")))
+                .filter(|f| is_image_name(f))
                 .collect();
             files.sort();
             out.extend(files);
@@ -50,7 +107,8 @@ pub fn image_files(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
         }
     }
     if out.is_empty() {
-        bail!("embed: no PNG images in {:?}", inputs);
+        let names: Vec<String> = inputs.iter().map(|p| p.display().to_string()).collect();
+        bail!("embed: no PNG or JPEG images in {}", names.join(", "));
     }
     Ok(out)
 }
@@ -70,7 +128,7 @@ pub fn embed_batch(
     let spec = dataset::spec("embeddings")?;
     let (pe, hd) = (enc.config.projection, enc.config.hidden);
     let mut writer =
-        PartWriter::create_sized(out, spec, &[("image_embeds", pe as i32), ("pooled", hd as i32)], 1 << 12)?;
+        PartWriter::create_sized(out, spec, &[("embedding", pe as i32), ("pooled", hd as i32)], 1 << 12)?;
     let grid: ArrayRef = match patch_grid {
         Some(kind) => {
             let g: Vec<f32> = enc.patch_grid(&o, kind)?.flatten_all()?.to_vec1()?;
@@ -83,7 +141,7 @@ pub fn embed_batch(
         Arc::new(UInt32Array::from_iter_values(0..n as u32)),
         Arc::new(StringArray::from_iter_values(names.iter())),
         fixed_size_list(
-            writer.schema().field_with_name("image_embeds")?.data_type(),
+            writer.schema().field_with_name("embedding")?.data_type(),
             Arc::new(Float32Array::from(emb)),
         )?,
         fixed_size_list(writer.schema().field_with_name("pooled")?.data_type(), Arc::new(Float32Array::from(pooled)))?,
@@ -94,12 +152,12 @@ pub fn embed_batch(
     Ok(())
 }
 
-/// PNG files → preprocessed batch.
+/// PNG or JPEG files → preprocessed batch.
 pub fn load_images(enc: &ClipVision, files: &[PathBuf]) -> Result<(Vec<String>, Tensor)> {
     let mut pixels = Vec::new();
     let mut names = Vec::new();
     for f in files {
-        let (rgb, w, h) = read_png(f)?;
+        let (rgb, w, h) = read_image(f)?;
         if w.min(h) < 2 {
             bail!("{}: a {w}x{h} image is too small", f.display());
         }
@@ -117,6 +175,9 @@ pub fn load_npy(enc: &ClipVision, path: &Path) -> Result<(Vec<String>, Tensor)> 
     let s = enc.config.image;
     match t.dims() {
         [b, 3, h, w] if *h == s && *w == s => Ok(((0..*b).map(|i| format!("npy[{i}]")).collect(), t)),
-        dims => bail!("{}: shape {dims:?}, the encoder wants (B, 3, {s}, {s}) already normalised", path.display()),
+        dims => {
+            let shape: Vec<String> = dims.iter().map(|d| d.to_string()).collect();
+            bail!("{}: shape ({}), the encoder wants (B, 3, {s}, {s}) already normalised", path.display(), shape.join(", "))
+        }
     }
 }

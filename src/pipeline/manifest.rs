@@ -100,7 +100,8 @@ impl Drop for Lock {
 }
 
 /// Records a finished part. Parts written for another shard count are dropped from the
-/// manifest and deleted, so a dataset never mixes two partitionings.
+/// manifest and deleted, so a dataset never mixes two partitionings; the runner only gets
+/// here with another shard count when the user asked to rebuild (`--force`).
 pub fn record_part(dataset_dir: &Path, template: &Manifest, name: String, entry: PartEntry) -> Result<Manifest> {
     let _lock = Lock::take(dataset_dir)?;
     let mut m = match Manifest::read_or_warn(dataset_dir) {
@@ -116,7 +117,10 @@ pub fn record_part(dataset_dir: &Path, template: &Manifest, name: String, entry:
     let stale: Vec<String> = m.parts.iter().filter(|(_, e)| e.shards != entry.shards).map(|(k, _)| k.clone()).collect();
     for k in stale {
         m.parts.remove(&k);
-        let _ = std::fs::remove_file(dataset_dir.join(&k));
+        let p = dataset_dir.join(&k);
+        if std::fs::remove_file(&p).is_ok() {
+            tracing::info!("removed {} (rebuilt with {} shards)", p.display(), entry.shards);
+        }
     }
     m.parts.insert(name, entry);
     let text = serde_json::to_string_pretty(&m)? + "\n";

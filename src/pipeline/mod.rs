@@ -2,6 +2,7 @@
 //! up to date.
 
 pub mod config;
+pub mod integrity;
 pub mod manifest;
 
 use std::collections::BTreeMap;
@@ -53,6 +54,12 @@ pub trait Stage: Sync {
     /// The configuration this stage's output depends on (hashed into the manifest).
     fn config(&self, cfg: &PipelineConfig) -> serde_json::Value;
     fn run_shard(&self, ctx: &ShardContext) -> Result<ShardOutput>;
+    /// Checks, before any stage of the pipeline runs, what this stage will need that the
+    /// configuration names (weight files, a GPU adapter), so a bad setting fails at once
+    /// and not after hours of earlier stages.
+    fn preflight(&self, _cfg: &PipelineConfig) -> Result<()> {
+        Ok(())
+    }
 }
 
 /// How `run` was asked to behave.
@@ -61,6 +68,8 @@ pub struct RunOptions {
     pub force: bool,
     /// Run only this shard of `n`; `n` overrides the pipeline's shard count.
     pub shard: Option<(u32, u32)>,
+    /// Check the sha256 of a finished part before skipping it (a damaged part is redone).
+    pub verify: bool,
 }
 
 /// What happened to one part.
@@ -99,13 +108,102 @@ fn config_hash(stage: &dyn Stage, cfg: &PipelineConfig) -> String {
     hex::encode(Sha256::digest(v.to_string().as_bytes()))
 }
 
-/// Runs one stage over the selected shards.
-pub fn run_stage(stage: &dyn Stage, cfg: &PipelineConfig, root: &Path, opts: &RunOptions) -> Result<Vec<PartOutcome>> {
-    let shards = opts.shard.map_or(cfg.shards(), |(_, n)| n);
+/// The shard count a run uses: `--shard`'s, else the pipeline's.
+fn shard_count(cfg: &PipelineConfig, opts: &RunOptions) -> u32 {
+    opts.shard.map_or(cfg.shards(), |(_, n)| n)
+}
+
+/// A root holds one shard count per dataset: a run with another count would have to delete
+/// finished parts, so it is refused unless the user asked to rebuild (`--force`).
+fn check_shard_count(stage: &dyn Stage, root: &Path, shards: u32, opts: &RunOptions) -> Result<()> {
+    if opts.force {
+        return Ok(());
+    }
+    let dir = root.join(stage.output());
+    let Some(m) = Manifest::read_or_warn(&dir) else { return Ok(()) };
+    if m.shards != shards && !m.parts.is_empty() {
+        let how = match opts.shard {
+            Some((i, _)) => format!("--shard {i}/{shards}"),
+            None => format!("a pipeline with {shards} shards"),
+        };
+        bail!(
+            "{}: the {} dataset there has {} shards ({} parts written); this run asks for {shards} ({how}). \
+             A root holds one shard count per dataset. Keep {} shards (--shard i/{}), pass --force to rebuild {} \
+             with {shards} shards (its {}-shard parts are then deleted), or write to another --out",
+            dir.display(),
+            stage.output(),
+            m.shards,
+            m.parts.len(),
+            m.shards,
+            m.shards,
+            stage.output(),
+            m.shards
+        );
+    }
+    Ok(())
+}
+
+/// Everything that can be checked before the first stage writes: each stage's own needs
+/// (weights, device), the shard count of every output dataset, and the input datasets that
+/// no stage of this run produces.
+pub fn preflight(stages: &[&dyn Stage], cfg: &PipelineConfig, root: &Path, opts: &RunOptions) -> Result<()> {
+    let shards = shard_count(cfg, opts);
     let selected: Vec<u32> = match opts.shard {
         Some((i, _)) => vec![i],
         None => (0..shards).collect(),
     };
+    let mut produced: Vec<&str> = Vec::new();
+    for stage in stages {
+        stage.preflight(cfg).with_context(|| format!("stage {}", stage.name().as_str()))?;
+        check_shard_count(*stage, root, shards, opts)?;
+        for &name in stage.inputs() {
+            if produced.contains(&name) {
+                continue;
+            }
+            let dir = root.join(name);
+            let m = Manifest::read(&dir)?.ok_or_else(|| {
+                anyhow!(
+                    "stage {}: input dataset {} has no manifest at {} (run its stage first)",
+                    stage.name().as_str(),
+                    name,
+                    dir.display()
+                )
+            })?;
+            for &shard in &selected {
+                if m.part(shard, shards).is_none() {
+                    bail!(
+                        "stage {}: input dataset {} has no part {} (it has {} shards; run its stage with the same shard count first)",
+                        stage.name().as_str(),
+                        name,
+                        part_name(shard, shards),
+                        m.shards
+                    );
+                }
+            }
+        }
+        produced.push(stage.output());
+    }
+    Ok(())
+}
+
+/// Runs one stage over the selected shards, after its preflight checks.
+pub fn run_stage(stage: &dyn Stage, cfg: &PipelineConfig, root: &Path, opts: &RunOptions) -> Result<Vec<PartOutcome>> {
+    preflight(&[stage], cfg, root, opts)?;
+    run_stage_unchecked(stage, cfg, root, opts)
+}
+
+fn run_stage_unchecked(
+    stage: &dyn Stage,
+    cfg: &PipelineConfig,
+    root: &Path,
+    opts: &RunOptions,
+) -> Result<Vec<PartOutcome>> {
+    let shards = shard_count(cfg, opts);
+    let selected: Vec<u32> = match opts.shard {
+        Some((i, _)) => vec![i],
+        None => (0..shards).collect(),
+    };
+    check_shard_count(stage, root, shards, opts)?;
     let out_dir = root.join(stage.output());
     let hash = config_hash(stage, cfg);
     let spec = dataset::spec(stage.output())?;
@@ -122,6 +220,7 @@ pub fn run_stage(stage: &dyn Stage, cfg: &PipelineConfig, root: &Path, opts: &Ru
     let mut outcomes = Vec::new();
     for shard in selected {
         let mut inputs = Vec::new();
+        let mut entries = Vec::new();
         let mut shas = Vec::new();
         for &name in stage.inputs() {
             let dir = root.join(name);
@@ -150,8 +249,9 @@ pub fn run_stage(stage: &dyn Stage, cfg: &PipelineConfig, root: &Path, opts: &Ru
                     name
                 );
             }
-            inputs.push(path);
             shas.push(format!("{name}={}", entry.info.sha256));
+            entries.push((name, path.clone(), entry.clone()));
+            inputs.push(path);
         }
         // One input: its sha256; several: the sha256 of their list.
         let fingerprint = match shas.len() {
@@ -164,14 +264,29 @@ pub fn run_stage(stage: &dyn Stage, cfg: &PipelineConfig, root: &Path, opts: &Ru
         if !opts.force {
             if let Some(m) = Manifest::read_or_warn(&out_dir) {
                 if let Some(e) = m.part(shard, shards) {
-                    let size_ok = std::fs::metadata(&output).map(|md| md.len() == e.info.bytes).unwrap_or(false);
-                    if e.config_hash == hash && e.input_fingerprint == fingerprint && size_ok {
-                        tracing::info!("{label}: up to date, skipped ({} rows)", e.info.rows);
-                        outcomes.push(PartOutcome::Skipped);
-                        continue;
+                    if e.config_hash == hash && e.input_fingerprint == fingerprint {
+                        match integrity::check_part(&output, e, opts.verify) {
+                            None => {
+                                let checked = if opts.verify { ", sha256 verified" } else { "" };
+                                tracing::info!("{label}: up to date, skipped ({} rows{checked})", e.info.rows);
+                                outcomes.push(PartOutcome::Skipped);
+                                continue;
+                            }
+                            Some(problem) => tracing::warn!("{label}: {}: {problem}; redoing it", output.display()),
+                        }
                     }
                 }
             }
+        }
+        // What the stage reads is what the manifests describe: a part damaged after it was
+        // written stops the stage before any of it is consumed.
+        let checked = std::time::Instant::now();
+        for (name, path, entry) in &entries {
+            integrity::check_input(path, name, entry)
+                .with_context(|| format!("stage {} shard {shard}/{shards}", stage.name().as_str()))?;
+        }
+        if !entries.is_empty() {
+            tracing::debug!("{label}: input sha256 checked in {:.2} s", checked.elapsed().as_secs_f64());
         }
         let started = std::time::Instant::now();
         let ctx = ShardContext { config: cfg, root, shard, shards, inputs, output: output.clone() };
@@ -199,16 +314,17 @@ pub fn run_stage(stage: &dyn Stage, cfg: &PipelineConfig, root: &Path, opts: &Ru
     Ok(outcomes)
 }
 
-/// Runs the pipeline's stages in order.
+/// Runs the pipeline's stages in order, after checking what all of them need.
 pub fn run_pipeline(
     cfg: &PipelineConfig,
     root: &Path,
     opts: &RunOptions,
 ) -> Result<Vec<(StageName, Vec<PartOutcome>)>> {
+    let stages: Vec<&dyn Stage> = cfg.pipeline.stages.iter().map(|&n| crate::stages::stage(n)).collect();
+    preflight(&stages, cfg, root, opts)?;
     let mut all = Vec::new();
-    for &name in &cfg.pipeline.stages {
-        let stage = crate::stages::stage(name);
-        all.push((name, run_stage(stage, cfg, root, opts)?));
+    for (&name, stage) in cfg.pipeline.stages.iter().zip(stages) {
+        all.push((name, run_stage_unchecked(stage, cfg, root, opts)?));
     }
     Ok(all)
 }

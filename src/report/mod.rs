@@ -10,19 +10,49 @@ use arrow::array::{Float32Array, ListArray, StringArray, UInt32Array, UInt8Array
 use polars::prelude::*;
 
 use crate::dataset::{self, column, open_part, write_atomic};
+use crate::pipeline::integrity::Completeness;
+use crate::pipeline::manifest::Manifest;
 
-fn quality_frame(root: &Path) -> Result<LazyFrame> {
+/// The quality dataset as a lazy frame over the parts its manifest lists. An incomplete
+/// dataset (missing parts, or parts of another shard count) would give tables over a
+/// fraction of the views, so it is refused unless `allow_incomplete`.
+fn quality_frame(root: &Path, allow_incomplete: bool) -> Result<LazyFrame> {
     let dir = root.join("quality");
-    let parts = crate::inspect::parts(&dir)
-        .with_context(|| format!("{} has no quality dataset (run the quality stage)", root.display()))?;
+    if !dir.is_dir() {
+        bail!("{} has no quality dataset (run the quality stage)", root.display());
+    }
+    let mut parts = crate::inspect::parts(&dir)?;
+    match Manifest::read(&dir)? {
+        Some(m) => {
+            let c = Completeness::of(&dir, &m)?;
+            if !c.is_complete() || !c.unlisted.is_empty() {
+                if !allow_incomplete {
+                    bail!(
+                        "{}: {}. Finish the quality stage for every shard first, or pass --allow-incomplete \
+                         to report over the parts there are",
+                        dir.display(),
+                        c.describe()
+                    );
+                }
+                tracing::warn!("{}: {}; reporting over the listed parts that are there", dir.display(), c.describe());
+            }
+            parts.retain(|p| c.present.iter().any(|n| p.file_name().is_some_and(|f| f.to_string_lossy() == *n)));
+        }
+        None if !allow_incomplete => bail!(
+            "{}: no {} (the quality stage did not finish); pass --allow-incomplete to report anyway",
+            dir.display(),
+            crate::pipeline::manifest::MANIFEST
+        ),
+        None => {}
+    }
     if parts.is_empty() {
         bail!("{} has no Parquet parts", dir.display());
     }
     for p in &parts {
         dataset::validate_part(p, dataset::spec("quality")?)?;
     }
-    let glob = format!("{}/*.parquet", dir.display());
-    Ok(LazyFrame::scan_parquet(PlRefPath::from(glob.as_str()), ScanArgsParquet::default())?)
+    let paths: Vec<PlRefPath> = parts.iter().map(|p| PlRefPath::from(p.display().to_string().as_str())).collect();
+    Ok(LazyFrame::scan_parquet_files(paths.into(), ScanArgsParquet { glob: false, ..ScanArgsParquet::default() })?)
 }
 
 fn summary(lf: LazyFrame, by: &[&str]) -> LazyFrame {
@@ -41,14 +71,14 @@ fn summary(lf: LazyFrame, by: &[&str]) -> LazyFrame {
 }
 
 /// The report tables as text.
-pub fn report(root: &Path, worst: usize) -> Result<String> {
+pub fn report(root: &Path, worst: usize, allow_incomplete: bool) -> Result<String> {
     // Show whole tables unless the user configured polars' formatting.
     for (k, v) in [("POLARS_FMT_MAX_COLS", "16"), ("POLARS_TABLE_WIDTH", "180"), ("POLARS_FMT_STR_LEN", "40")] {
         if std::env::var_os(k).is_none() {
             std::env::set_var(k, v);
         }
     }
-    let lf = quality_frame(root)?;
+    let lf = quality_frame(root, allow_incomplete)?;
     let mut out = String::new();
     let all = lf.clone().with_column(lit("all").alias("views_of"));
     writeln!(out, "Render quality in {}\n", root.display())?;
@@ -89,8 +119,8 @@ type ViewKey = (String, u32, u32, u32);
 
 /// Writes `dir/index.html` and one PNG per view (ground truth left, render right) for the
 /// `n` best and `n` worst views by PSNR.
-pub fn gallery(root: &Path, dir: &Path, n: usize) -> Result<Vec<PathBuf>> {
-    let lf = quality_frame(root)?;
+pub fn gallery(root: &Path, dir: &Path, n: usize, allow_incomplete: bool) -> Result<Vec<PathBuf>> {
+    let lf = quality_frame(root, allow_incomplete)?;
     let pick = |desc: bool| -> Result<DataFrame> {
         Ok(lf
             .clone()

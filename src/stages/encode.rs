@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use arrow::array::{ArrayRef, Float32Array, RecordBatch, StringArray, UInt32Array};
 use serde::{Deserialize, Serialize};
 
@@ -62,6 +62,26 @@ impl EncoderSettings {
             .and_then(|w| w.describe())
             .unwrap_or_else(|e| serde_json::json!({ "error": e.to_string() }));
         serde_json::json!({ "encoder": self, "weights": weights })
+    }
+
+    /// The weights a run will load exist and hold every tensor of the configured model.
+    pub fn preflight(&self) -> Result<()> {
+        if let Weights::File(p) = self.resolved_weights()? {
+            let from = if std::env::var("UNITEDVLN_CLIP_WEIGHTS").is_ok_and(|v| !v.is_empty()) {
+                "UNITEDVLN_CLIP_WEIGHTS"
+            } else {
+                "encoder.weights"
+            };
+            if !p.is_file() {
+                bail!(
+                    "{from}: {} does not exist. Point it at a local model.safetensors of openai/clip-vit-base-patch16, \
+                     or use random:SEED for a smoke run (meaningless features)",
+                    p.display()
+                );
+            }
+            crate::encoder::clip::check_weights(&p, &self.model).context(from)?;
+        }
+        Ok(())
     }
 
     /// Loads the encoder, warning when its weights are random.
@@ -151,6 +171,9 @@ impl Stage for EncodeStage {
     }
     fn output(&self) -> &'static str {
         "feature_cloud"
+    }
+    fn preflight(&self, cfg: &PipelineConfig) -> Result<()> {
+        cfg.encoder.preflight()
     }
     fn config(&self, cfg: &PipelineConfig) -> serde_json::Value {
         let mut v = cfg.encoder.manifest_config();

@@ -119,7 +119,7 @@ impl Stage for GaussiansStage {
                 )?,
                 Arc::new(Float32Array::from(p.opacities)),
                 fixed_size_list(
-                    spec_type(spec, "colour"),
+                    spec_type(spec, "rgb"),
                     Arc::new(Float32Array::from(flat3(&|i| colours[i].map(|c| c as f32 / 255.0)))),
                 )?,
             ];
@@ -140,7 +140,7 @@ pub fn decode_gaussians(batch: &RecordBatch, file: &Path) -> Result<Gaussians> {
     let quat = column::<FixedSizeListArray>(batch, "quat", file)?;
     let scale = column::<FixedSizeListArray>(batch, "scale", file)?;
     let opacity = column::<Float32Array>(batch, "opacity", file)?;
-    let colour = column::<FixedSizeListArray>(batch, "colour", file)?;
+    let colour = column::<FixedSizeListArray>(batch, "rgb", file)?;
     let values = |a: &FixedSizeListArray| -> Vec<f32> {
         a.values().as_any().downcast_ref::<Float32Array>().expect("schema checked").values().to_vec()
     };

@@ -126,6 +126,14 @@ impl Stage for RenderStage {
     fn output(&self) -> &'static str {
         "renders"
     }
+    fn preflight(&self, cfg: &PipelineConfig) -> Result<()> {
+        // `gpu` must find an adapter now, not after the CPU stages before it; `auto` falls
+        // back to the CPU by design.
+        if cfg.render.device == DeviceChoice::Gpu {
+            Splatter::select(DeviceChoice::Gpu, &GpuOptions::default())?;
+        }
+        Ok(())
+    }
     fn config(&self, cfg: &PipelineConfig) -> serde_json::Value {
         // Ground truth comes from the simulator: its scenes and camera are inputs too.
         serde_json::json!({ "render": cfg.render, "camera": cfg.camera, "simulator": cfg.simulator })

@@ -25,6 +25,9 @@ impl Stage for TargetsStage {
     fn output(&self) -> &'static str {
         "clip_targets"
     }
+    fn preflight(&self, cfg: &PipelineConfig) -> Result<()> {
+        cfg.encoder.preflight()
+    }
     fn config(&self, cfg: &PipelineConfig) -> serde_json::Value {
         cfg.encoder.manifest_config()
     }

@@ -30,14 +30,28 @@ pub fn unitedvln_env(args: &[&str], env: &[(&str, &str)]) -> Output {
         .expect("binary runs")
 }
 
-/// The GPU tests run on whatever wgpu adapter there is (lavapipe in CI: .ci/run installs
-/// it). They fail without one, unless UNITEDVLN_SKIP_GPU_TESTS=1 says to skip them.
+/// The GPU tests run on whatever wgpu adapter there is (lavapipe in CI). Without one (no
+/// Vulkan loader or driver: a fresh machine) they skip with one line saying what to install,
+/// unless UNITEDVLN_REQUIRE_GPU=1 — which .ci/run sets, after installing lavapipe — makes
+/// that a failure, so CI never passes with the GPU path untested.
 pub fn skip_gpu_tests() -> bool {
-    let skip = std::env::var("UNITEDVLN_SKIP_GPU_TESTS").is_ok_and(|v| v == "1");
-    if skip {
-        eprintln!("UNITEDVLN_SKIP_GPU_TESTS=1: GPU test skipped");
+    use unitedvln::render::splat::gpu::{GpuOptions, GpuSplatter};
+    static PROBE: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
+    let probe = PROBE.get_or_init(|| {
+        GpuSplatter::open(&GpuOptions::default(), true).map(|_| ()).map_err(|e| format!("{e:#}"))
+    });
+    match probe {
+        Ok(()) => false,
+        Err(e) if std::env::var("UNITEDVLN_REQUIRE_GPU").is_ok_and(|v| v == "1") => {
+            panic!("UNITEDVLN_REQUIRE_GPU=1 but there is no GPU adapter: {e}")
+        }
+        Err(_) => {
+            eprintln!(
+                "GPU test skipped: no Vulkan adapter (install one with `apt-get install libvulkan1 mesa-vulkan-drivers`; UNITEDVLN_REQUIRE_GPU=1 makes this a failure)"
+            );
+            true
+        }
     }
-    skip
 }
 
 pub fn ok(out: &Output) -> String {

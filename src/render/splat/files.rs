@@ -115,7 +115,9 @@ pub fn load_gaussians(path: &Path, episode: Option<&str>, step: Option<u32>) -> 
             path.display(),
             match (episode, step) {
                 (None, None) => String::new(),
-                _ => format!(" for episode {:?} step {:?}", episode, step),
+                (Some(e), None) => format!(" for episode {e}"),
+                (None, Some(s)) => format!(" at step {s}"),
+                (Some(e), Some(s)) => format!(" for episode {e} at step {s}"),
             }
         );
     }
@@ -155,7 +157,7 @@ pub fn write_outputs(dir: &Path, images: &[SplatImage]) -> Result<Vec<PathBuf>> 
         u(&|i| i.width),
         u(&|i| i.height),
         u(&|i| i.channels as u32),
-        list(spec_type(spec, "colour"), &lens(&|i| i.colour.len()), cat(&|i| &i.colour))?,
+        list(spec_type(spec, "rgb"), &lens(&|i| i.colour.len()), cat(&|i| &i.colour))?,
         list(spec_type(spec, "alpha"), &lens(&|i| i.alpha.len()), cat(&|i| &i.alpha))?,
         list(spec_type(spec, "depth"), &lens(&|i| i.depth.len()), cat(&|i| &i.depth))?,
     ];

@@ -49,7 +49,14 @@ impl AdapterDescription {
         AdapterDescription {
             name: info.name.clone(),
             backend: info.backend.to_string(),
-            device_type: format!("{:?}", info.device_type),
+            device_type: match info.device_type {
+                wgpu::DeviceType::DiscreteGpu => "discrete GPU",
+                wgpu::DeviceType::IntegratedGpu => "integrated GPU",
+                wgpu::DeviceType::VirtualGpu => "virtual GPU",
+                wgpu::DeviceType::Cpu => "CPU (software)",
+                wgpu::DeviceType::Other => "other",
+            }
+            .to_string(),
             driver: info.driver.clone(),
             driver_info: info.driver_info.clone(),
         }
@@ -173,10 +180,11 @@ impl GpuSplatter {
         let all = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
         if all.is_empty() {
             bail!(
-                "no GPU adapter: wgpu found no Vulkan device (WGPU_BACKEND={:?}, VK_ICD_FILENAMES={:?}); \
-                 install a Vulkan driver (mesa-vulkan-drivers gives lavapipe on any CPU) or use --device cpu",
-                std::env::var("WGPU_BACKEND").ok(),
-                std::env::var("VK_ICD_FILENAMES").ok()
+                "no GPU adapter: wgpu found no Vulkan device ({}); install a Vulkan loader and driver \
+                 (apt-get install libvulkan1 mesa-vulkan-drivers gives lavapipe on any CPU) or use --device cpu",
+                ["WGPU_BACKEND", "VK_ICD_FILENAMES"]
+                    .map(|k| format!("{k} {}", std::env::var(k).map_or("not set".to_string(), |v| format!("= {v}"))))
+                    .join(", ")
             );
         }
         let adapter = match std::env::var("WGPU_ADAPTER_NAME") {
@@ -184,7 +192,7 @@ impl GpuSplatter {
                 let w = wanted.to_lowercase();
                 let names: Vec<String> = all.iter().map(|a| a.get_info().name).collect();
                 all.into_iter().find(|a| a.get_info().name.to_lowercase().contains(&w)).ok_or_else(|| {
-                    anyhow!("WGPU_ADAPTER_NAME={wanted:?} matches none of the adapters: {}", names.join(", "))
+                    anyhow!("WGPU_ADAPTER_NAME = '{wanted}' matches none of the adapters: {}", names.join(", "))
                 })?
             }
             Err(_) => {
@@ -323,7 +331,7 @@ impl GpuSplatter {
         self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| anyhow!("GPU wait: {e}"))?;
         rx.recv().context("GPU readback lost")?.map_err(|e| anyhow!("GPU readback: {e}"))?;
         let mut data = {
-            let view = out.get_mapped_range(..).map_err(|e| anyhow!("GPU readback: {e:?}"))?;
+            let view = out.get_mapped_range(..).map_err(|e| anyhow!("GPU readback: {e}"))?;
             bytemuck::cast_slice::<u8, u32>(&view).to_vec()
         };
         out.unmap();
@@ -815,7 +823,7 @@ impl Readback {
     fn finish(mut self, out: &mut [Vec<SplatImage>]) -> Result<()> {
         self.rx.recv().context("GPU readback lost")?.map_err(|e| anyhow!("GPU readback: {e}"))?;
         {
-            let view = self.staging.get_mapped_range(..self.used).map_err(|e| anyhow!("GPU readback: {e:?}"))?;
+            let view = self.staging.get_mapped_range(..self.used).map_err(|e| anyhow!("GPU readback: {e}"))?;
             let data: &[f32] = bytemuck::cast_slice(&view);
             let pixels: usize = self.cams.iter().map(|(_, c)| (c.width * c.height) as usize).sum();
             let ch = self.channels;
