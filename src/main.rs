@@ -41,6 +41,39 @@ struct RunArgs {
     device: Option<DeviceChoice>,
 }
 
+#[derive(Args)]
+struct SplatArgs {
+    /// A gaussians dataset directory (the episode's part is found from its manifest) or one part file.
+    #[arg(long)]
+    gaussians: PathBuf,
+    /// Where to look from: `recorded` (the step's own panorama), `candidates` (a panorama at each
+    /// candidate waypoint of the step), or a JSON file {"convention": "camera_to_world" or
+    /// "world_to_camera", "frame": "opencv" or "habitat", "cameras": [...]}.
+    #[arg(long, default_value = "candidates")]
+    cameras: String,
+    /// Directory for view-NNN.png and splat.parquet.
+    #[arg(long)]
+    out: PathBuf,
+    /// Only this episode's Gaussians (needed for recorded and candidate cameras).
+    #[arg(long)]
+    episode: Option<String>,
+    /// Only this step's Gaussians, P′_t (needed for recorded and candidate cameras).
+    #[arg(long)]
+    step: Option<u32>,
+    /// The trajectories dataset (or part) with the step's cameras and candidates (default: beside the gaussians dataset).
+    #[arg(long)]
+    trajectories: Option<PathBuf>,
+    /// Alpha clamp (0.999 as gsplat; 0.99 as the Inria code).
+    #[arg(long, default_value_t = 0.999)]
+    alpha_max: f32,
+    /// Background colour as r,g,b in [0, 1].
+    #[arg(long, default_value = "0,0,0")]
+    background: String,
+    /// auto: a hardware GPU when there is one, else the CPU; cpu; gpu: any wgpu adapter.
+    #[arg(long, value_enum, default_value = "auto")]
+    device: DeviceChoice,
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Run the stages the pipeline names, in order, skipping parts already done.
@@ -59,31 +92,8 @@ enum Command {
     Render(RunArgs),
     /// Stage `quality`: PSNR, SSIM, L1, depth error and coverage of every render (renders → quality).
     Quality(RunArgs),
-    /// Render Gaussians (gaussians schema) at the cameras of a JSON file: PNGs and splat.parquet.
-    Splat {
-        #[arg(long)]
-        gaussians: PathBuf,
-        /// {"convention": "camera_to_world"|"world_to_camera", "frame": "opencv"|"habitat", "cameras": [...]}
-        #[arg(long)]
-        cameras: PathBuf,
-        #[arg(long)]
-        out: PathBuf,
-        /// Only this episode's Gaussians.
-        #[arg(long)]
-        episode: Option<String>,
-        /// Only this step's Gaussians.
-        #[arg(long)]
-        step: Option<u32>,
-        /// Alpha clamp (0.999 as gsplat; 0.99 as the Inria code).
-        #[arg(long, default_value_t = 0.999)]
-        alpha_max: f32,
-        /// Background colour as r,g,b in [0, 1].
-        #[arg(long, default_value = "0,0,0")]
-        background: String,
-        /// auto: a hardware GPU when there is one, else the CPU; gpu: any wgpu adapter.
-        #[arg(long, value_enum, default_value = "auto")]
-        device: DeviceChoice,
-    },
+    /// Render Gaussians (gaussians schema) at a recorded step's cameras, its candidate waypoints, or the cameras of a JSON file: PNGs and splat.parquet.
+    Splat(SplatArgs),
     /// CLIP embeddings of PNG or JPEG images (or a normalised NCHW .npy batch) → an embeddings Parquet.
     Embed {
         /// model.safetensors (Hugging Face names) or random:SEED.
@@ -104,6 +114,7 @@ enum Command {
         /// fused (what the pipeline runs) or reference (candle-transformers' model, op for op).
         #[arg(long, value_enum, default_value = "fused")]
         forward: unitedvln::encoder::Forward,
+        /// The embeddings Parquet to write (schema `embeddings`).
         #[arg(long)]
         out: PathBuf,
     },
@@ -152,9 +163,13 @@ enum SchemaAction {
     /// The known datasets and their schema versions.
     List,
     /// Print a dataset's schema file.
-    Show { dataset: String },
+    Show {
+        /// Dataset name, e.g. trajectories (see `schema list`).
+        dataset: String,
+    },
     /// Check Parquet files or dataset directories against their schema.
     Validate {
+        /// Parquet files or dataset directories.
         paths: Vec<PathBuf>,
         /// Dataset to check against (default: the file's metadata, or its directory name).
         #[arg(long)]
@@ -225,38 +240,61 @@ fn validate(paths: &[PathBuf], dataset_name: Option<&str>) -> Result<()> {
     Ok(())
 }
 
-fn splat(
-    gaussians: &Path,
-    cameras: &Path,
-    out: &Path,
-    episode: Option<&str>,
-    step: Option<u32>,
-    alpha_max: f32,
-    background: &str,
-    device: DeviceChoice,
-) -> Result<()> {
+fn splat(a: &SplatArgs) -> Result<()> {
+    use unitedvln::render::splat::viewpoints::{episode_part, sibling_trajectories, step_cameras, StepViews};
     use unitedvln::render::splat::{files, gpu::GpuOptions, SplatSettings, Splatter};
-    let background: Vec<f32> = background
+    let background: Vec<f32> = a
+        .background
         .split(',')
         .map(|v| v.trim().parse::<f32>().map_err(|_| anyhow::anyhow!("--background: '{v}' is not a number")))
         .collect::<Result<_>>()?;
-    if !(alpha_max > 0.0 && alpha_max < 1.0) {
+    if !(a.alpha_max > 0.0 && a.alpha_max < 1.0) {
         bail!("--alpha-max must be in (0, 1)");
     }
-    let g = files::load_gaussians(gaussians, episode, step)?;
-    let cams = files::load_cameras(cameras)?;
-    let settings = SplatSettings { alpha_max, background, ..SplatSettings::default() };
-    let splatter = Splatter::select(device, &GpuOptions::default())?;
+    let part = if a.gaussians.is_dir() {
+        episode_part(&a.gaussians, "gaussians", a.episode.as_deref())?
+    } else {
+        a.gaussians.clone()
+    };
+    let which = match a.cameras.as_str() {
+        "recorded" => Some(StepViews::Recorded),
+        "candidates" => Some(StepViews::Candidates),
+        _ => None,
+    };
+    let (labels, cams): (Vec<String>, Vec<_>) = match which {
+        Some(w) => {
+            let (Some(episode), Some(step)) = (a.episode.as_deref(), a.step) else {
+                bail!("--cameras {}: name the step with --episode ID --step T", a.cameras);
+            };
+            let traj = match &a.trajectories {
+                Some(t) => t.clone(),
+                None => sibling_trajectories(&a.gaussians)?,
+            };
+            step_cameras(&traj, episode, step, w)?.into_iter().unzip()
+        }
+        None => {
+            let cams = files::load_cameras(Path::new(&a.cameras))?;
+            ((0..cams.len()).map(|i| format!("camera {i} of {}", a.cameras)).collect(), cams)
+        }
+    };
+    let g = files::load_gaussians(&part, a.episode.as_deref(), a.step)?;
+    let settings = SplatSettings { alpha_max: a.alpha_max, background, ..SplatSettings::default() };
+    let splatter = Splatter::select(a.device, &GpuOptions::default())?;
     let t = std::time::Instant::now();
     let images = splatter.render_views(&g, &cams, &settings)?;
     tracing::info!(
-        "rendered {} views of {} Gaussians in {:.1} ms",
+        "rendered {} views of {} Gaussians from {} in {:.1} ms",
         images.len(),
         g.len(),
+        part.display(),
         t.elapsed().as_secs_f64() * 1e3
     );
-    for p in files::write_outputs(out, &images)? {
-        println!("{}", p.display());
+    let paths = files::write_outputs(&a.out, &images)?;
+    for (p, label) in paths.iter().zip(labels.iter().map(Some).chain(std::iter::repeat(None))) {
+        match label {
+            Some(l) => println!("{}: {l}", p.display()),
+            None => println!("{}", p.display()),
+        }
     }
     Ok(())
 }
@@ -326,9 +364,7 @@ fn main() -> ExitCode {
             SchemaAction::Show { dataset: d } => dataset::spec(d).map(|s| print!("{}", s.source)),
             SchemaAction::Validate { paths, dataset: d } => validate(paths, d.as_deref()),
         },
-        Command::Splat { gaussians, cameras, out, episode, step, alpha_max, background, device } => {
-            splat(gaussians, cameras, out, episode.as_deref(), *step, *alpha_max, background, *device)
-        }
+        Command::Splat(a) => splat(a),
         Command::Embed { weights, config, images, raw_npy, patch_grid, forward, out } => {
             embed(weights, config.as_deref(), images, raw_npy.as_deref(), patch_grid.as_deref(), *forward, out)
         }

@@ -8,6 +8,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 pub struct Progress {
     label: String,
+    unit: String,
     total: u64,
     done: u64,
     bar: Option<ProgressBar>,
@@ -33,7 +34,7 @@ impl Progress {
             b
         });
         let now = Instant::now();
-        Progress { label, total, done: 0, bar, last_log: now, started: now }
+        Progress { label, unit: unit.to_string(), total, done: 0, bar, last_log: now, started: now }
     }
 
     pub fn inc(&mut self, n: u64) {
@@ -43,16 +44,26 @@ impl Progress {
             None => {
                 if self.last_log.elapsed() >= LOG_EVERY {
                     self.last_log = Instant::now();
-                    tracing::info!(
-                        "{}: {}/{} ({:.0} s)",
-                        self.label,
-                        self.done,
-                        self.total,
-                        self.started.elapsed().as_secs_f64()
-                    );
+                    tracing::info!("{}", self.line());
                 }
             }
         }
+    }
+
+    /// "stq 0/2: 4/12 steps (33%), 21 s, about 42 s left".
+    fn line(&self) -> String {
+        let elapsed = self.started.elapsed().as_secs_f64();
+        let done = self.done.min(self.total);
+        let mut s = format!("{}: {}/{} {}", self.label, self.done, self.total, self.unit);
+        if self.total > 0 {
+            s.push_str(&format!(" ({:.0}%)", 100.0 * done as f64 / self.total as f64));
+        }
+        s.push_str(&format!(", {elapsed:.0} s"));
+        if done > 0 && done < self.total {
+            let left = elapsed * (self.total - done) as f64 / done as f64;
+            s.push_str(&format!(", about {left:.0} s left"));
+        }
+        s
     }
 
     pub fn finish(self) {

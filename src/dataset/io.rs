@@ -170,8 +170,9 @@ pub fn open_part(path: &Path, spec: &DatasetSpec, batch_rows: usize) -> Result<P
     let builder = ParquetRecordBatchReaderBuilder::try_new(file)
         .with_context(|| format!("{}: not a readable Parquet file", path.display()))?;
     spec.check(builder.schema(), &path.display().to_string())?;
+    let total = builder.metadata().file_metadata().num_rows().max(0) as u64;
     let inner = builder.with_batch_size(batch_rows.max(1)).build()?;
-    Ok(PartReader { inner, path: path.to_path_buf(), row: 0 })
+    Ok(PartReader { inner, path: path.to_path_buf(), row: 0, total })
 }
 
 /// The record batches of a part; a failure while decoding (a damaged page, a codec) names
@@ -180,6 +181,14 @@ pub struct PartReader {
     inner: ParquetRecordBatchReader,
     path: PathBuf,
     row: u64,
+    total: u64,
+}
+
+impl PartReader {
+    /// Rows in the part (from its footer): the total a progress bar counts to.
+    pub fn rows(&self) -> u64 {
+        self.total
+    }
 }
 
 impl Iterator for PartReader {

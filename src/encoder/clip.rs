@@ -147,7 +147,7 @@ pub struct ClipOutput {
 /// Which implementation of the vision tower runs (`unitedvln embed --forward`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum Forward {
-    /// Fused element-wise passes ([`super::vision_tower::VisionTower`]); the default.
+    /// The fused inference forward the pipeline runs (bias and residual inside the matrix products, one-pass softmax and GELU).
     #[default]
     Fused,
     /// candle-transformers' `ClipVisionTransformer`, op for op.

@@ -87,8 +87,12 @@ impl EncoderSettings {
     /// Loads the encoder, warning when its weights are random.
     pub fn load(&self, stage: &str) -> Result<ClipVision> {
         let weights = self.resolved_weights()?;
+        // Once per run, not once per stage and shard.
+        static WARNED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
         if let Weights::Random(seed) = weights {
-            tracing::warn!("{stage}: random encoder weights (seed {seed}): features are meaningless; set encoder.weights or UNITEDVLN_CLIP_WEIGHTS to a model.safetensors");
+            if !WARNED.swap(true, std::sync::atomic::Ordering::Relaxed) {
+                tracing::warn!("random encoder weights (seed {seed}, first loaded by {stage}): CLIP features and targets are meaningless; set encoder.weights or UNITEDVLN_CLIP_WEIGHTS to a model.safetensors");
+            }
         }
         ClipVision::load(&weights, &self.model)
     }
@@ -190,7 +194,7 @@ impl Stage for EncodeStage {
         let spec = dataset::spec("feature_cloud")?;
         let mut writer = PartWriter::create_sized(&ctx.output, spec, &[("feature", size as i32)], 1 << 16)?;
         let reader = open_part(input, dataset::spec("trajectories")?, set.batch_views.max(1))?;
-        let mut progress = Progress::new(format!("encode {}/{}", ctx.shard, ctx.shards), 0, "views");
+        let mut progress = Progress::new(format!("encode {}/{}", ctx.shard, ctx.shards), reader.rows(), "views");
         let (mut row, mut skipped, mut patches) = (0usize, 0u64, 0u64);
         for batch in reader {
             let batch = batch?;

@@ -89,7 +89,7 @@ impl Stage for QualityStage {
         let spec = dataset::spec("quality")?;
         let mut writer = PartWriter::create(&ctx.output, spec, 1 << 16)?;
         let reader = open_part(input, dataset::spec("renders")?, 64)?;
-        let mut progress = Progress::new(format!("quality {}/{}", ctx.shard, ctx.shards), 0, "views");
+        let mut progress = Progress::new(format!("quality {}/{}", ctx.shard, ctx.shards), reader.rows(), "views");
         let mut row = 0usize;
         for batch in reader {
             let batch = batch?;

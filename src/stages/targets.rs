@@ -40,7 +40,7 @@ impl Stage for TargetsStage {
         let spec = dataset::spec("clip_targets")?;
         let mut writer = PartWriter::create_sized(&ctx.output, spec, &[("embedding", size as i32)], 1 << 14)?;
         let reader = open_part(input, dataset::spec("renders")?, set.batch_views.max(1))?;
-        let mut progress = Progress::new(format!("targets {}/{}", ctx.shard, ctx.shards), 0, "views");
+        let mut progress = Progress::new(format!("targets {}/{}", ctx.shard, ctx.shards), reader.rows(), "views");
         let mut row = 0usize;
         for batch in reader {
             let batch = batch?;

@@ -14,6 +14,7 @@ pub enum DeviceChoice {
     /// Vulkan such as lavapipe is slower than the CPU renderer and is not chosen).
     #[default]
     Auto,
+    /// The CPU renderer (rayon); never opens a GPU.
     Cpu,
     /// Any wgpu adapter, software ones included; an error when there is none.
     Gpu,

@@ -11,6 +11,7 @@ use rayon::prelude::*;
 pub mod backend;
 pub mod files;
 pub mod gpu;
+pub mod viewpoints;
 
 pub use backend::{DeviceChoice, Splatter};
 

@@ -1,0 +1,78 @@
+//! The command line for people: every subcommand and argument has help text, no Rust debug
+//! formatting in help, and `splat` renders a recorded step of a pipeline's output with one
+//! command.
+
+mod common;
+
+const SUBCOMMANDS: &[&str] = &[
+    "run", "episodes", "simulate", "project", "stq", "gaussians", "render", "quality", "encode", "targets", "splat",
+    "embed", "report", "verify", "inspect", "schema list", "schema show", "schema validate",
+];
+
+#[test]
+fn every_argument_has_help_text_and_no_debug_formatting() {
+    for sub in SUBCOMMANDS {
+        let mut args: Vec<&str> = sub.split(' ').collect();
+        args.push("--help");
+        let out = common::unitedvln(&args);
+        common::ok(&out);
+        let text = String::from_utf8_lossy(&out.stdout).to_string();
+        for bad in ["Some(", "None", "[\"", "[`", "`]"] {
+            assert!(!text.contains(bad), "`{sub} --help` shows {bad}: {text}");
+        }
+        // In long help each argument is a line `  --name <V>` or `  <NAME>` followed by an
+        // indented description line; possible values come as `- value: text`.
+        let lines: Vec<&str> = text.lines().collect();
+        for (i, l) in lines.iter().enumerate() {
+            let t = l.trim_start();
+            let is_arg = (t.starts_with("--") || t.starts_with('<') || t.starts_with("-h")) && l.starts_with("  ");
+            if is_arg && !t.contains("  ") {
+                let next = lines.get(i + 1).map(|n| n.trim()).unwrap_or("");
+                assert!(!next.is_empty(), "`{sub}`: {t} has no help text:\n{text}");
+            }
+            if let Some(v) = t.strip_prefix("- ") {
+                assert!(v.contains(':'), "`{sub}`: value {v} has no help text:\n{text}");
+            }
+        }
+    }
+}
+
+#[test]
+fn splat_renders_a_recorded_step_from_a_dataset_directory() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = common::TINY.replace("shards = 1", "shards = 2").replace("episodes_per_scene = 1", "episodes_per_scene = 2");
+    let p = common::write_pipeline(dir.path(), "tiny.toml", &cfg);
+    let out = dir.path().join("out");
+    let o = out.to_str().unwrap();
+    let stages = ["episodes", "simulate", "project", "stq", "gaussians"];
+    for s in stages {
+        common::ok(&common::unitedvln(&[s, p.to_str().unwrap(), "--out", o]));
+    }
+    let g = out.join("gaussians");
+    let gs = g.to_str().unwrap();
+    let views = dir.path().join("views");
+    // Without an episode, the error lists some.
+    let r = common::unitedvln(&["splat", "--gaussians", gs, "--out", views.to_str().unwrap()]);
+    assert!(!r.status.success());
+    let err = String::from_utf8_lossy(&r.stderr).to_string();
+    assert!(err.contains("--episode") && err.contains("simhouse-1-000-ep00"), "{err}");
+    let episode = "simhouse-1-000-ep001";
+    let ok = common::unitedvln(&[
+        "splat", "--gaussians", gs, "--episode", episode, "--step", "1", "--cameras", "recorded", "--device", "cpu", "--out",
+        views.to_str().unwrap(),
+    ]);
+    common::ok(&ok);
+    let listing = String::from_utf8_lossy(&ok.stdout).to_string();
+    assert!(listing.contains("view-011.png: recorded view 11"), "{listing}");
+    // The recorded views of a step are well covered by its own Gaussians: not one flat colour.
+    let (rgb, w, h) = unitedvln::encoder::files::read_png(&views.join("view-000.png")).unwrap();
+    assert_eq!((w, h), (32, 32));
+    let distinct: std::collections::BTreeSet<[u8; 3]> = rgb.chunks(3).map(|c| [c[0], c[1], c[2]]).collect();
+    assert!(distinct.len() > 50, "a meaningful view, not one colour: {} colours", distinct.len());
+    let ok = common::unitedvln(&[
+        "splat", "--gaussians", gs, "--episode", episode, "--step", "1", "--device", "cpu", "--out",
+        dir.path().join("cands").to_str().unwrap(),
+    ]);
+    common::ok(&ok);
+    assert!(String::from_utf8_lossy(&ok.stdout).contains("candidate 0"), "default cameras are the candidates");
+}
