@@ -91,6 +91,15 @@ fn quality_table_matches_recomputed_metrics_and_report_runs() {
             b.as_any().downcast_ref::<UInt8Array>().unwrap().values().iter().map(|&v| v as f32 / 255.0).collect();
         assert!((psnr(&a, &b) as f32 - psnr_col.value(i)).abs() < 1e-3);
     }
+    // How far each view looks: the median of its valid ground-truth depths.
+    let gd = rb.column_by_name("gt_depth").unwrap().as_any().downcast_ref::<ListArray>().unwrap();
+    let med = qb.column_by_name("gt_depth_median").unwrap().as_any().downcast_ref::<Float32Array>().unwrap();
+    for i in (0..qb.num_rows()).step_by(5) {
+        let d = gd.value(i);
+        let mut d: Vec<f32> = d.as_any().downcast_ref::<Float32Array>().unwrap().values().iter().copied().filter(|v| *v > 0.0).collect();
+        d.sort_by(|a, b| a.total_cmp(b));
+        assert_eq!(med.value(i), d[(d.len() - 1) / 2], "row {i}");
+    }
     // Timing is off by default: render_ms is null, so reruns are byte-identical.
     assert_eq!(qb.column_by_name("render_ms").unwrap().null_count(), qb.num_rows());
 
@@ -110,13 +119,29 @@ fn quality_table_matches_recomputed_metrics_and_report_runs() {
         text.contains("By scene and split") && text.contains("psnr_mean") && text.contains("Worst 3 views"),
         "{text}"
     );
+    assert!(text.contains("By ground-truth depth") && text.contains("gt_depth_median"), "{text}");
     let html = std::fs::read_to_string(dir.path().join("g/index.html")).unwrap();
-    assert_eq!(html.matches("<img").count(), 4, "2 best and 2 worst views");
+    assert_eq!(html.matches("<img").count(), 6, "2 best, 2 median and 2 worst views");
+    // The median views are the two closest to the median PSNR.
+    let mut all: Vec<f32> = psnr_col.values().iter().copied().filter(|v| v.is_finite()).collect();
+    all.sort_by(|a, b| a.total_cmp(b));
+    let m = (all[(all.len() - 1) / 2] + all[all.len() / 2]) / 2.0;
+    let mut gaps: Vec<f32> = all.iter().map(|v| (v - m).abs()).collect();
+    gaps.sort_by(|a, b| a.total_cmp(b));
+    let shown: Vec<f32> = html
+        .lines()
+        .filter(|l| l.starts_with("<tr><td>median"))
+        .map(|l| l.split("</td><td>").nth(5).unwrap().parse::<f32>().unwrap())
+        .collect();
+    assert_eq!(shown.len(), 2, "{html}");
+    for s in shown {
+        assert!((s - m).abs() <= gaps[1] + 0.01, "median example {s} dB, median {m} dB");
+    }
     let pngs = std::fs::read_dir(dir.path().join("g"))
         .unwrap()
         .filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "png"))
         .count();
-    assert_eq!(pngs, 4);
+    assert_eq!(pngs, 6);
 }
 
 #[test]

@@ -96,6 +96,28 @@ pub fn report(root: &Path, worst: usize, allow_incomplete: bool) -> Result<Strin
         "By distance to the nearest visited position (metres, floor; 3 = 3 m or more):\n{}\n",
         summary(bucketed, &["distance_m"]).collect()?
     )?;
+    // How far the view looks: a view facing a wall a few centimetres away is easy to render
+    // and must not carry the headline. Buckets by the median valid ground-truth depth.
+    let d = col("gt_depth_median");
+    let by_depth = lf.clone().with_column(
+        when(d.clone().lt(lit(0.5f32)))
+            .then(lit("a: < 0.5 m"))
+            .when(d.clone().lt(lit(1.0f32)))
+            .then(lit("b: 0.5-1 m"))
+            .when(d.clone().lt(lit(2.0f32)))
+            .then(lit("c: 1-2 m"))
+            .when(d.clone().lt(lit(4.0f32)))
+            .then(lit("d: 2-4 m"))
+            .when(d.is_not_null())
+            .then(lit("e: >= 4 m"))
+            .otherwise(lit("f: no depth"))
+            .alias("gt_depth"),
+    );
+    writeln!(
+        out,
+        "By ground-truth depth (median of the view's valid depths):\n{}\n",
+        summary(by_depth, &["gt_depth"]).collect()?
+    )?;
     let worst_df = lf
         .sort(["psnr"], SortMultipleOptions::default())
         .select([
@@ -107,6 +129,7 @@ pub fn report(root: &Path, worst: usize, allow_incomplete: bool) -> Result<Strin
             col("ssim"),
             col("coverage"),
             col("nearest_visited"),
+            col("gt_depth_median"),
         ])
         .limit(worst as IdxSize)
         .collect()?;
@@ -118,19 +141,32 @@ pub fn report(root: &Path, worst: usize, allow_incomplete: bool) -> Result<Strin
 type ViewKey = (String, u32, u32, u32);
 
 /// Writes `dir/index.html` and one PNG per view (ground truth left, render right) for the
-/// `n` best and `n` worst views by PSNR.
+/// `n` best, the `n` closest to the median and the `n` worst views by PSNR: the median
+/// views show what a typical render looks like.
 pub fn gallery(root: &Path, dir: &Path, n: usize, allow_incomplete: bool) -> Result<Vec<PathBuf>> {
     let lf = quality_frame(root, allow_incomplete)?;
+    let keys = [col("episode_id"), col("step"), col("target"), col("view"), col("psnr"), col("ssim")];
     let pick = |desc: bool| -> Result<DataFrame> {
         Ok(lf
             .clone()
             .sort(["psnr"], SortMultipleOptions::default().with_order_descending(desc))
-            .select([col("episode_id"), col("step"), col("target"), col("view"), col("psnr"), col("ssim")])
+            .select(keys.clone())
             .limit(n as IdxSize)
             .collect()?)
     };
+    let finite = lf.clone().filter(col("psnr").is_finite());
+    let median = finite.clone().select([col("psnr").median()]).collect()?.column("psnr")?.f32()?.get(0);
+    let middle = match median {
+        Some(m) => finite
+            .with_column(((col("psnr") - lit(m)) * (col("psnr") - lit(m))).alias("from_median"))
+            .sort(["from_median"], SortMultipleOptions::default())
+            .select(keys.clone())
+            .limit(n as IdxSize)
+            .collect()?,
+        None => pick(true)?.head(Some(0)),
+    };
     let mut chosen: BTreeMap<ViewKey, (String, f32, f32)> = BTreeMap::new();
-    for (label, df) in [("best", pick(true)?), ("worst", pick(false)?)] {
+    for (label, df) in [("best", pick(true)?), ("median", middle), ("worst", pick(false)?)] {
         let ids = df.column("episode_id")?.str()?.clone();
         let steps = df.column("step")?.u32()?.clone();
         let targets = df.column("target")?.u32()?.clone();
@@ -195,8 +231,8 @@ pub fn gallery(root: &Path, dir: &Path, n: usize, allow_incomplete: bool) -> Res
             }
         }
     }
-    // Best first (descending PSNR), then worst (ascending).
-    rows_html.sort_by(|a, b| a.0.cmp(&b.0).then(if a.0 == "best" { b.1.total_cmp(&a.1) } else { a.1.total_cmp(&b.1) }));
+    // Best, median (both by descending PSNR), then worst (ascending).
+    rows_html.sort_by(|a, b| a.0.cmp(&b.0).then(if a.0 == "worst" { a.1.total_cmp(&b.1) } else { b.1.total_cmp(&a.1) }));
     let mut html = String::from(
         "<!doctype html><meta charset=\"utf-8\"><title>unitedvln render gallery</title>\n<style>body{font-family:sans-serif}td{padding:4px}img{image-rendering:pixelated;width:448px}</style>\n<h1>Render gallery</h1><p>Left: simulator ground truth. Right: splatted render.</p>\n<table><tr><th></th><th>episode</th><th>step</th><th>target</th><th>view</th><th>PSNR</th><th>SSIM</th><th>ground truth | render</th></tr>\n",
     );

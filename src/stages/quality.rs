@@ -24,6 +24,8 @@ pub struct ViewQuality {
     pub l1: f64,
     pub depth_mae: Option<f64>,
     pub coverage: f64,
+    /// Median of the valid ground-truth depths (the lower middle value for an even count).
+    pub gt_depth_median: Option<f64>,
 }
 
 /// Scores a render (float colour, alpha, depth) against u8 ground truth and its depth.
@@ -50,7 +52,19 @@ pub fn score(
         l1: metrics::l1(rgb, &gt),
         depth_mae: (n > 0).then(|| err / n as f64),
         coverage: metrics::coverage(alpha),
+        gt_depth_median: median_valid_depth(gt_depth),
     }
+}
+
+/// The median of the depths that are measurements (finite, > 0); None if there are none.
+pub fn median_valid_depth(depth: &[f32]) -> Option<f64> {
+    let mut v: Vec<f32> = depth.iter().copied().filter(|d| d.is_finite() && *d > 0.0).collect();
+    if v.is_empty() {
+        return None;
+    }
+    let mid = (v.len() - 1) / 2;
+    let (_, m, _) = v.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
+    Some(*m as f64)
 }
 
 /// Row `r` of a list column of primitive `T`, checked against its expected length.
@@ -137,6 +151,9 @@ impl Stage for QualityStage {
                 f(scores.iter().map(|s| s.l1 as f32).collect()),
                 Arc::new(Float32Array::from(scores.iter().map(|s| s.depth_mae.map(|v| v as f32)).collect::<Vec<_>>())),
                 f(scores.iter().map(|s| s.coverage as f32).collect()),
+                Arc::new(Float32Array::from(
+                    scores.iter().map(|s| s.gt_depth_median.map(|v| v as f32)).collect::<Vec<_>>(),
+                )),
                 keep("n_gaussians")?,
                 keep("render_ms")?,
                 keep("nearest_visited")?,
