@@ -59,6 +59,9 @@ pub fn sha256_file(path: &Path) -> Result<String> {
     Ok(hex::encode(h.finalize()))
 }
 
+/// Bytes of encoded data a row group may buffer before it is flushed.
+pub const MAX_ROW_GROUP_BYTES: usize = 32 << 20;
+
 /// A Parquet part being written.
 pub struct PartWriter {
     path: PathBuf,
@@ -116,11 +119,15 @@ impl PartWriter {
             bail!("internal: batch for {} does not have the dataset's schema", self.path.display());
         }
         self.rows += batch.num_rows() as u64;
-        self.writer
-            .as_mut()
-            .expect("writer open")
-            .write(batch)
-            .with_context(|| format!("writing {}", self.tmp.display()))
+        let w = self.writer.as_mut().expect("writer open");
+        w.write(batch).with_context(|| format!("writing {}", self.tmp.display()))?;
+        // A row group is buffered in memory until it is flushed: cap it by bytes as well as
+        // rows, so a writer's memory does not grow with the shard (wide rows such as CLIP
+        // features would otherwise buffer hundreds of MB).
+        if w.memory_size() >= MAX_ROW_GROUP_BYTES {
+            w.flush().with_context(|| format!("writing {}", self.tmp.display()))?;
+        }
+        Ok(())
     }
 
     /// Ends the row group now (callers group rows by step so readers can stream them).

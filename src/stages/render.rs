@@ -30,8 +30,13 @@ use crate::sim::{render_view, House};
 pub enum TargetViews {
     /// The whole panorama at the target, with the agent's heading.
     Panorama,
-    /// One view at the target, looking along the direction from the agent to it.
+    /// One view at the target, looking along the direction from the agent to it. Candidates
+    /// lie where straight walking ends, so this view mostly faces the wall just behind the
+    /// candidate: easy to render, and not what the policy sees.
     Facing,
+    /// One view at the target at a random heading (supp. B.2), seeded by the step, the
+    /// candidate and `render.seed`: the cost of `facing` without its bias.
+    RandomHeading,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -90,6 +95,11 @@ pub fn targets(cfg: &PipelineConfig, ctx: &StepContext, visited: &[[f64; 3]]) ->
         let views = match r.views {
             TargetViews::Panorama => (0..rig.views).map(|v| (v, rig.pose(c.position, ctx.agent_heading, v))).collect(),
             TargetViews::Facing => vec![(0, rig.pose(c.position, ctx.agent_heading - c.angle, 0))],
+            TargetViews::RandomHeading => {
+                let h = Sha256::digest(format!("heading/{}/{}/{}/{k}", r.seed, ctx.episode_id, ctx.step).as_bytes());
+                let mut rng = ChaCha8Rng::seed_from_u64(u64::from_be_bytes(h[..8].try_into().expect("8 bytes")));
+                vec![(0, rig.pose(c.position, rng.random_range(0.0..std::f64::consts::TAU), 0))]
+            }
         };
         out.push(Target { kind: "candidate", candidate: k as u32, views, nearest_visited: nearest(c.position) });
     }
@@ -108,7 +118,7 @@ pub fn targets(cfg: &PipelineConfig, ctx: &StepContext, visited: &[[f64; 3]]) ->
             let heading = rng.random_range(0.0..std::f64::consts::TAU);
             let views = match r.views {
                 TargetViews::Panorama => (0..rig.views).map(|v| (v, rig.pose(c.position, heading, v))).collect(),
-                TargetViews::Facing => vec![(0, rig.pose(c.position, heading, 0))],
+                TargetViews::Facing | TargetViews::RandomHeading => vec![(0, rig.pose(c.position, heading, 0))],
             };
             out.push(Target { kind: "random", candidate: k as u32, views, nearest_visited: nearest(c.position) });
         }
