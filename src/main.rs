@@ -337,7 +337,23 @@ fn embed(
     Ok(())
 }
 
+/// glibc raises its mmap threshold each time a large buffer is freed (up to 32 MiB), after
+/// which batch-sized buffers come from the heap and stay resident when freed: memory then
+/// creeps up with the number of batches (episodes) though the live data does not. A fixed
+/// threshold of 128 KiB sends large buffers to mmap, returned to the system when freed, so a
+/// stage's memory is set by its largest batch. `MALLOC_MMAP_THRESHOLD_` still overrides it.
+fn fix_allocator_threshold() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    if std::env::var_os("MALLOC_MMAP_THRESHOLD_").is_none() {
+        // SAFETY: mallopt only changes the allocator's tuning; called before any threads start.
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, 128 * 1024);
+        }
+    }
+}
+
 fn main() -> ExitCode {
+    fix_allocator_threshold();
     let cli = Cli::parse();
     init_logging();
     if let Err(e) = unitedvln::dataset::temporary::exit_on_signals() {

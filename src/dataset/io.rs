@@ -173,11 +173,30 @@ impl Drop for PartWriter {
 
 /// Opens a part after checking its schema against the spec; errors name the file.
 pub fn open_part(path: &Path, spec: &DatasetSpec, batch_rows: usize) -> Result<PartReader> {
+    open_part_columns(path, spec, batch_rows, None)
+}
+
+/// As [`open_part`], decoding only the named columns (the whole schema is still checked):
+/// a stage that needs the ground truth of `renders` need not decode its renders.
+pub fn open_part_columns(
+    path: &Path,
+    spec: &DatasetSpec,
+    batch_rows: usize,
+    columns: Option<&[&str]>,
+) -> Result<PartReader> {
     let file = File::open(path).with_context(|| format!("opening {}", path.display()))?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+    let mut builder = ParquetRecordBatchReaderBuilder::try_new(file)
         .with_context(|| format!("{}: not a readable Parquet file", path.display()))?;
     spec.check(builder.schema(), &path.display().to_string())?;
     let total = builder.metadata().file_metadata().num_rows().max(0) as u64;
+    if let Some(names) = columns {
+        let roots: Vec<usize> = names
+            .iter()
+            .map(|n| builder.schema().index_of(n).map_err(|_| anyhow!("{}: missing column '{n}'", path.display())))
+            .collect::<Result<_>>()?;
+        let mask = parquet::arrow::ProjectionMask::roots(builder.parquet_schema(), roots);
+        builder = builder.with_projection(mask);
+    }
     let inner = builder.with_batch_size(batch_rows.max(1)).build()?;
     Ok(PartReader { inner, path: path.to_path_buf(), row: 0, total })
 }

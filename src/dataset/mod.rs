@@ -6,7 +6,7 @@ pub mod schema;
 pub mod temporary;
 pub mod trajectories;
 
-pub use io::{column, open_part, read_part, validate_part, write_atomic, PartInfo, PartWriter};
+pub use io::{column, open_part, open_part_columns, read_part, validate_part, write_atomic, PartInfo, PartWriter};
 pub use schema::{spec, DatasetSpec};
 
 use std::path::{Path, PathBuf};

@@ -192,7 +192,7 @@ pub fn gallery(root: &Path, dir: &Path, n: usize, allow_incomplete: bool) -> Res
     let mut rows_html: Vec<(String, f32, String)> = Vec::new();
     let spec = dataset::spec("renders")?;
     for part in crate::inspect::parts(&root.join("renders"))? {
-        for batch in open_part(&part, spec, 64)? {
+        for batch in open_part(&part, spec, 8)? {
             let batch = batch?;
             let ids = column::<StringArray>(&batch, "episode_id", &part)?;
             let steps = column::<UInt32Array>(&batch, "step", &part)?;

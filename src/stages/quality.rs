@@ -102,7 +102,8 @@ impl Stage for QualityStage {
         let input = ctx.input(0);
         let spec = dataset::spec("quality")?;
         let mut writer = PartWriter::create(&ctx.output, spec, 1 << 16)?;
-        let reader = open_part(input, dataset::spec("renders")?, 64)?;
+        // A rendered view is about 1.2 MB at 224²: a few at a time keeps memory flat.
+        let reader = open_part(input, dataset::spec("renders")?, 8)?;
         let mut progress = Progress::new(format!("quality {}/{}", ctx.shard, ctx.shards), reader.rows(), "views");
         let mut row = 0usize;
         for batch in reader {

@@ -7,7 +7,7 @@ use anyhow::Result;
 use arrow::array::{Array, ArrayRef, Float32Array, ListArray, RecordBatch, UInt32Array, UInt8Array};
 
 use crate::dataset::arrays::{fixed_size_list, list, spec_type};
-use crate::dataset::{self, column, open_part, PartWriter};
+use crate::dataset::{self, column, open_part_columns, PartWriter};
 use crate::encoder::clip::l2_normalise;
 use crate::encoder::preprocess::clip_preprocess;
 use crate::pipeline::{PipelineConfig, ShardContext, ShardOutput, Stage, StageName};
@@ -39,7 +39,9 @@ impl Stage for TargetsStage {
         let size = set.model.projection;
         let spec = dataset::spec("clip_targets")?;
         let mut writer = PartWriter::create_sized(&ctx.output, spec, &[("embedding", size as i32)], 1 << 14)?;
-        let reader = open_part(input, dataset::spec("renders")?, set.batch_views.max(1))?;
+        // Only the ground truth and the keys: the renders themselves are most of the bytes.
+        let wanted = ["episode_id", "step", "target", "kind", "candidate", "view", "width", "height", "gt_rgb"];
+        let reader = open_part_columns(input, dataset::spec("renders")?, set.batch_views.max(1), Some(&wanted))?;
         let mut progress = Progress::new(format!("targets {}/{}", ctx.shard, ctx.shards), reader.rows(), "views");
         let mut row = 0usize;
         for batch in reader {
