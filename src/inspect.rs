@@ -25,6 +25,17 @@ pub fn parts(dir: &Path) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
+/// The dataset directories of an output root (those with a manifest), sorted by name.
+pub fn dataset_dirs(root: &Path) -> Result<Vec<PathBuf>> {
+    let mut subs: Vec<PathBuf> = std::fs::read_dir(root)
+        .with_context(|| format!("reading {}", root.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_dir() && Manifest::path(p).exists())
+        .collect();
+    subs.sort();
+    Ok(subs)
+}
+
 /// A report of one part file, one dataset directory, or every dataset under an output root.
 pub fn inspect(path: &Path) -> Result<String> {
     if path.is_file() {
@@ -36,11 +47,7 @@ pub fn inspect(path: &Path) -> Result<String> {
     let dir = path;
     let own = parts(dir)?;
     if own.is_empty() && !Manifest::path(dir).exists() {
-        let mut subs: Vec<PathBuf> = std::fs::read_dir(dir)?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.is_dir() && Manifest::path(p).exists())
-            .collect();
-        subs.sort();
+        let subs = dataset_dirs(dir)?;
         if subs.is_empty() {
             bail!("{} has no Parquet parts and no dataset directories", dir.display());
         }

@@ -215,11 +215,7 @@ pub fn datasets_under(path: &Path, only: &[String]) -> Result<Vec<PathBuf>> {
         }
         return Ok(out);
     }
-    let mut subs: Vec<PathBuf> = std::fs::read_dir(path)?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.is_dir() && Manifest::path(p).exists())
-        .collect();
-    subs.sort();
+    let subs = crate::inspect::dataset_dirs(path)?;
     if subs.is_empty() {
         bail!("{} holds no datasets (no {} below it)", path.display(), super::manifest::MANIFEST);
     }

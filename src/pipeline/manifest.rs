@@ -61,10 +61,15 @@ impl Manifest {
     /// The manifest of an output dataset, or None (with a warning) when it cannot be read,
     /// e.g. one written by another version: its parts are then redone.
     pub fn read_or_warn(dataset_dir: &Path) -> Option<Manifest> {
+        // Said once per run, not once per shard and check.
+        static WARNED: std::sync::Mutex<std::collections::BTreeSet<PathBuf>> =
+            std::sync::Mutex::new(std::collections::BTreeSet::new());
         match Self::read(dataset_dir) {
             Ok(m) => m,
             Err(e) => {
-                tracing::warn!("{e:#}; its parts will be redone");
+                if WARNED.lock().unwrap_or_else(|p| p.into_inner()).insert(dataset_dir.to_path_buf()) {
+                    tracing::warn!("{e:#}; its parts will be redone");
+                }
                 None
             }
         }

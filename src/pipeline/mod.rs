@@ -143,6 +143,19 @@ fn check_shard_count(stage: &dyn Stage, root: &Path, shards: u32, opts: &RunOpti
     Ok(())
 }
 
+/// The manifest of one of a stage's input datasets, or an error that says what to run.
+fn input_manifest(stage: &dyn Stage, root: &Path, name: &str) -> Result<Manifest> {
+    let dir = root.join(name);
+    Manifest::read(&dir)?.ok_or_else(|| {
+        anyhow!(
+            "stage {}: input dataset {} has no manifest at {} (run its stage first)",
+            stage.name().as_str(),
+            name,
+            dir.display()
+        )
+    })
+}
+
 /// Everything that can be checked before the first stage writes: each stage's own needs
 /// (weights, device), the shard count of every output dataset, and the input datasets that
 /// no stage of this run produces.
@@ -160,15 +173,7 @@ pub fn preflight(stages: &[&dyn Stage], cfg: &PipelineConfig, root: &Path, opts:
             if produced.contains(&name) {
                 continue;
             }
-            let dir = root.join(name);
-            let m = Manifest::read(&dir)?.ok_or_else(|| {
-                anyhow!(
-                    "stage {}: input dataset {} has no manifest at {} (run its stage first)",
-                    stage.name().as_str(),
-                    name,
-                    dir.display()
-                )
-            })?;
+            let m = input_manifest(*stage, root, name)?;
             for &shard in &selected {
                 if m.part(shard, shards).is_none() {
                     bail!(
@@ -223,15 +228,7 @@ fn run_stage_unchecked(
         let mut entries = Vec::new();
         let mut shas = Vec::new();
         for &name in stage.inputs() {
-            let dir = root.join(name);
-            let m = Manifest::read(&dir)?.ok_or_else(|| {
-                anyhow!(
-                    "stage {}: input dataset {} has no manifest at {} (run its stage first)",
-                    stage.name().as_str(),
-                    name,
-                    dir.display()
-                )
-            })?;
+            let m = input_manifest(stage, root, name)?;
             let entry = m.part(shard, shards).ok_or_else(|| {
                 anyhow!(
                     "stage {}: input dataset {} has no part {} (run its stage with the same shard count first)",
