@@ -1,8 +1,12 @@
-//! Search-Then-Query against an O(N²) brute force on 2,000 points.
+//! Search-Then-Query against an O(N²) brute force on 2,000 points, and the incremental
+//! sampler against the from-scratch one on every step of synthetic and simulated episodes.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use unitedvln::stq::{search_then_query, StqParams};
+use unitedvln::pipeline::PipelineConfig;
+use unitedvln::stages::episodes::{plan_scene, scene_house};
+use unitedvln::stages::project::simulated_step_points;
+use unitedvln::stq::{search_then_query, voxel_key, within_radius, IncrementalStq, StqParams, StqResult};
 
 fn d2(a: &[f32; 3], b: &[f32; 3]) -> f32 {
     (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)
@@ -81,4 +85,150 @@ fn stq_matches_brute_force() {
     }
     let (nd, np) = (want.iter().filter(|w| w.2).count(), want.iter().filter(|w| w.3).count());
     assert!(nd > 100 && np > 10, "both selections are exercised: {nd} dense, {np} peaks");
+}
+
+/// Runs an episode through the incremental sampler and checks every step against
+/// `search_then_query` on B_t ∩ radius. Returns the steps' results.
+fn check_episode(steps: &[([f64; 3], Vec<[f32; 3]>)], params: &StqParams) -> Vec<StqResult> {
+    let mut inc = IncrementalStq::new(params);
+    let mut all: Vec<[f32; 3]> = Vec::new();
+    let mut out = Vec::new();
+    for (t, (centre, new)) in steps.iter().enumerate() {
+        all.extend_from_slice(new);
+        let got = inc.step(new, *centre);
+        assert_eq!(inc.points(), &all[..]);
+        let within: Vec<usize> = (0..all.len()).filter(|&i| within_radius(&all[i], centre, params.radius)).collect();
+        let pts: Vec<[f32; 3]> = within.iter().map(|&i| all[i]).collect();
+        let want = search_then_query(&pts, params);
+        assert_eq!(got.searched, want.searched, "step {t}: points passing Eq. 4");
+        assert_eq!(got.threshold.to_bits(), want.threshold.to_bits(), "step {t}: threshold");
+        let keep: Vec<usize> = want.keep.iter().map(|&k| within[k]).collect();
+        assert_eq!(got.keep, keep, "step {t}: kept points");
+        let bits = |r: &StqResult| r.density.iter().map(|d| d.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&got), bits(&want), "step {t}: densities");
+        assert_eq!(got.dense, want.dense, "step {t}: dense flags");
+        assert_eq!(got.peak, want.peak, "step {t}: peak flags");
+        out.push(got);
+    }
+    out
+}
+
+/// One synthetic step around `centre`: noisy patches of planes, points on an exact lattice
+/// (many equal distances), exact copies of earlier points, and scattered outliers.
+fn synthetic_step(rng: &mut ChaCha8Rng, centre: [f64; 3], earlier: &[[f32; 3]]) -> Vec<[f32; 3]> {
+    let c = centre.map(|v| v as f32);
+    let mut pts = Vec::new();
+    for _ in 0..4 {
+        let o = [c[0] + rng.random_range(-1.5..1.5), rng.random_range(0.0..2.0), c[2] + rng.random_range(-1.5..1.5)];
+        let axis = rng.random_range(0..3usize);
+        for _ in 0..150 {
+            let mut p = [0, 1, 2].map(|k| o[k] + 0.3 * (rng.random::<f32>() - 0.5));
+            p[axis] = o[axis] + 0.004 * (rng.random::<f32>() - 0.5);
+            pts.push(p);
+        }
+    }
+    let o = [(c[0] * 10.0).round() / 10.0, 1.0, (c[2] * 10.0).round() / 10.0];
+    for i in 0..12 {
+        for j in 0..12 {
+            pts.push([o[0] + 0.02 * i as f32, o[1], o[2] + 0.02 * j as f32]);
+        }
+    }
+    for _ in 0..60 {
+        let p = if earlier.is_empty() {
+            pts[rng.random_range(0..pts.len())]
+        } else {
+            earlier[rng.random_range(0..earlier.len())]
+        };
+        pts.push(p);
+    }
+    for _ in 0..80 {
+        pts.push([c[0] + rng.random_range(-2.5..2.5), rng.random_range(-0.5..2.5), c[2] + rng.random_range(-2.5..2.5)]);
+    }
+    pts
+}
+
+#[test]
+fn incremental_matches_from_scratch_on_synthetic_episodes() {
+    for seed in 0..3u64 {
+        let mut rng = ChaCha8Rng::seed_from_u64(100 + seed);
+        // A small radius and a camera that walks away and comes back: points leave and
+        // re-enter the window and voxels on its edge drop below the occupancy minimum.
+        let params = StqParams { radius: 1.6, ..StqParams::default() };
+        let path = [0.0, 0.4, 0.9, 1.5, 2.2, 1.4, 0.6, 0.2];
+        let mut all: Vec<[f32; 3]> = Vec::new();
+        let mut steps = Vec::new();
+        for (t, &x) in path.iter().enumerate() {
+            let centre = [x, 1.2, 0.3 * t as f64 * if seed % 2 == 0 { 1.0 } else { -0.5 }];
+            let new = synthetic_step(&mut rng, centre, &all);
+            all.extend_from_slice(&new);
+            steps.push((centre, new));
+        }
+        let results = check_episode(&steps, &params);
+        let count = |f: &dyn Fn(bool, bool) -> bool| -> usize {
+            results.iter().map(|r| r.dense.iter().zip(&r.peak).filter(|&(&d, &p)| f(d, p)).count()).sum()
+        };
+        assert!(count(&|d, _| d) > 0 && count(&|d, p| p && !d) > 0, "seed {seed}: both selections are exercised");
+        // The episode exercises what the incremental path must track.
+        let mut left = false;
+        let mut dropped = false;
+        let mut searched_less = false;
+        let mut prev_occupied: Vec<(i32, i32, i32)> = Vec::new();
+        let mut b: Vec<[f32; 3]> = Vec::new();
+        for (t, (centre, new)) in steps.iter().enumerate() {
+            b.extend_from_slice(new);
+            let window: Vec<[f32; 3]> = b.iter().copied().filter(|p| within_radius(p, centre, params.radius)).collect();
+            left |= window.len() < b.len();
+            searched_less |= results[t].searched < window.len();
+            let mut counts = std::collections::HashMap::new();
+            for p in &window {
+                *counts.entry(voxel_key(p, params.voxel)).or_insert(0u32) += 1;
+            }
+            dropped |= prev_occupied.iter().any(|v| counts.get(v).is_some_and(|&c| c < params.occupancy_min_points));
+            prev_occupied =
+                counts.into_iter().filter(|&(_, c)| c >= params.occupancy_min_points).map(|(v, _)| v).collect();
+        }
+        assert!(
+            left && dropped && searched_less,
+            "seed {seed}: window exits {left}, occupancy drops {dropped}, Eq. 4 drops {searched_less}"
+        );
+    }
+}
+
+#[test]
+fn incremental_handles_a_step_with_nothing_occupied() {
+    let params = StqParams::default();
+    // Step 0: too few points per voxel; step 1: a dense patch; step 2: the camera moves away
+    // from everything.
+    let sparse: Vec<[f32; 3]> = (0..20).map(|i| [i as f32 * 0.5, 1.0, 0.0]).collect();
+    let dense: Vec<[f32; 3]> =
+        (0..400).map(|i| [1.0 + 0.005 * (i % 20) as f32, 1.0, 0.005 * (i / 20) as f32]).collect();
+    let steps = vec![([0.0, 1.0, 0.0], sparse), ([0.0, 1.0, 0.0], dense), ([40.0, 1.0, 0.0], vec![[40.0, 1.0, 0.0]])];
+    let results = check_episode(&steps, &params);
+    assert_eq!(results[0], StqResult::default());
+    assert!(results[1].searched >= 400);
+    assert_eq!(results[2], StqResult::default());
+}
+
+#[test]
+fn incremental_matches_from_scratch_on_a_simulated_episode() {
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/pipelines/default.toml")).unwrap();
+    let mut cfg = PipelineConfig::parse(&text, "pipelines/default.toml").unwrap();
+    // 32² views keep the simulator and the from-scratch reference quick; a 4 m radius makes
+    // the walk move the window.
+    cfg.camera.width = 32;
+    cfg.camera.height = 32;
+    let rig = cfg.rig();
+    let house = scene_house(&cfg, 0);
+    let ep = plan_scene(&cfg, 0, &house).unwrap().remove(0).episode;
+    let steps: Vec<([f64; 3], Vec<[f32; 3]>)> = ep
+        .waypoints
+        .iter()
+        .zip(&ep.headings)
+        .take(5)
+        .map(|(&pos, &heading)| simulated_step_points(&house.scene, &rig, pos, heading))
+        .collect();
+    assert!(steps.len() >= 3, "the episode has several steps");
+    let params = StqParams { radius: 4.0, occupancy_min_points: 2, ..cfg.stq.clone() };
+    let results = check_episode(&steps, &params);
+    assert!(results.iter().all(|r| r.keep.len() > 100), "every step keeps primitives");
 }

@@ -2,19 +2,29 @@
 //! sparse primitives P′.
 //!
 //! 1. *Search*: an occupancy grid over the points (voxels holding at least
-//!    `occupancy_min_points` points are occupied); a KD-tree over the occupied voxel
-//!    centres; keep the points whose squared distance to the nearest occupied centre is
-//!    below ε² (Eq. 4). This drops isolated points away from any well-observed surface.
+//!    `occupancy_min_points` points are occupied); keep the points whose squared distance
+//!    to the nearest occupied centre is below ε² (Eq. 4), scanning the voxels within ε.
+//!    This drops isolated points away from any well-observed surface.
 //! 2. *Query*: for the kept points, the K nearest neighbours and the density
 //!    1/Σ_j D_ij over them (D = Euclidean distance, the point itself excluded); keep
 //!    Γ (density at or above the `density_quantile` quantile) ∪ Λ (peaks: density at
-//!    least that of each of its K neighbours) (Eq. 5).
+//!    least that of each of its K neighbours) (Eq. 5). The K nearest are the first K by
+//!    (d² in f32, index), so ties do not depend on the search structure.
+//!
+//! [`search_then_query`] samples one B_t from scratch; [`IncrementalStq`] follows an
+//! episode step by step with the same output at every step.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::num::NonZeroUsize;
 
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
+
+mod grid;
+mod incremental;
+
+pub use grid::PointGrid;
+pub use incremental::IncrementalStq;
 
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -56,27 +66,90 @@ pub struct StqResult {
     pub threshold: f32,
 }
 
-fn voxel_key(p: &[f32; 3], size: f64) -> (i32, i32, i32) {
+/// The occupancy voxel of a point.
+pub fn voxel_key(p: &[f32; 3], size: f64) -> (i32, i32, i32) {
     ((p[0] as f64 / size).floor() as i32, (p[1] as f64 / size).floor() as i32, (p[2] as f64 / size).floor() as i32)
 }
 
-/// Centres of the occupied voxels, in key order.
-pub fn occupied_centres(points: &[[f32; 3]], params: &StqParams) -> Vec<[f32; 3]> {
+fn voxel_centre(key: (i32, i32, i32), s: f64) -> [f32; 3] {
+    [((key.0 as f64 + 0.5) * s) as f32, ((key.1 as f64 + 0.5) * s) as f32, ((key.2 as f64 + 0.5) * s) as f32]
+}
+
+/// Squared distance in f32, summed in axis order: the one distance every STQ comparison uses,
+/// so the from-scratch and incremental paths agree to the bit.
+#[inline]
+pub fn d2(a: &[f32; 3], b: &[f32; 3]) -> f32 {
+    let (x, y, z) = (a[0] - b[0], a[1] - b[1], a[2] - b[2]);
+    x * x + y * y + z * z
+}
+
+/// Whether a point of B_t is within `radius` of the step's camera centre (in f64).
+#[inline]
+pub fn within_radius(p: &[f32; 3], centre: &[f64; 3], radius: f64) -> bool {
+    let d2 = (p[0] as f64 - centre[0]).powi(2) + (p[1] as f64 - centre[1]).powi(2) + (p[2] as f64 - centre[2]).powi(2);
+    d2 <= radius * radius
+}
+
+/// Eq. 4: whether the squared distance from `p` to the nearest occupied voxel centre is
+/// below ε². Scans the voxels that can hold such a centre, own voxel first (it decides
+/// almost every point on an observed surface).
+pub fn near_occupied(p: &[f32; 3], params: &StqParams, occupied: impl Fn(&(i32, i32, i32)) -> bool) -> bool {
+    let s = params.voxel;
+    let eps2 = (params.epsilon * params.epsilon) as f32;
+    let key = voxel_key(p, s);
+    if occupied(&key) && d2(p, &voxel_centre(key, s)) < eps2 {
+        return true;
+    }
+    // A centre `m` voxels away along an axis is at least (|m| − ½)·s away; one more voxel
+    // of margin covers rounding.
+    let reach = (params.epsilon / s + 0.5).floor() as i32 + 1;
+    for i in -reach..=reach {
+        for j in -reach..=reach {
+            for k in -reach..=reach {
+                let v = (key.0 + i, key.1 + j, key.2 + k);
+                if (i, j, k) != (0, 0, 0) && occupied(&v) && d2(p, &voxel_centre(v, s)) < eps2 {
+                    return true;
+                }
+            }
+        }
+    }
+    false
+}
+
+/// How many points each voxel holds.
+fn voxel_counts(points: &[[f32; 3]], params: &StqParams) -> HashMap<(i32, i32, i32), u32> {
     let mut counts: HashMap<(i32, i32, i32), u32> = HashMap::new();
     for p in points {
         *counts.entry(voxel_key(p, params.voxel)).or_default() += 1;
     }
-    let mut keys: Vec<(i32, i32, i32)> =
-        counts.into_iter().filter(|&(_, c)| c >= params.occupancy_min_points).map(|(k, _)| k).collect();
-    keys.sort_unstable();
-    let s = params.voxel;
-    keys.into_iter()
-        .map(|(i, j, k)| [((i as f64 + 0.5) * s) as f32, ((j as f64 + 0.5) * s) as f32, ((k as f64 + 0.5) * s) as f32])
-        .collect()
+    counts
 }
 
-/// Density 1/Σ_j D_ij over the K nearest neighbours of each point (itself excluded), and
-/// the neighbour indices. Returns (densities, neighbours row-major N × K).
+/// Centres of the occupied voxels, in key order.
+pub fn occupied_centres(points: &[[f32; 3]], params: &StqParams) -> Vec<[f32; 3]> {
+    let mut keys: Vec<(i32, i32, i32)> = voxel_counts(points, params)
+        .into_iter()
+        .filter(|&(_, c)| c >= params.occupancy_min_points)
+        .map(|(k, _)| k)
+        .collect();
+    keys.sort_unstable();
+    keys.into_iter().map(|k| voxel_centre(k, params.voxel)).collect()
+}
+
+/// Density 1/Σ_j D_ij of a point from its neighbours' squared distances, summed in f64 in
+/// the canonical order (ascending (d², index)).
+pub fn density_of(neighbours: &[(f32, u32)]) -> f32 {
+    if neighbours.is_empty() {
+        return f32::INFINITY;
+    }
+    let sum: f64 = neighbours.iter().map(|&(q, _)| (q as f64).sqrt()).sum();
+    (1.0 / sum) as f32
+}
+
+/// Density over the K nearest neighbours of each point (itself excluded), and the neighbour
+/// indices. The K nearest are canonical: the first K by (d² as f32, index), whatever order
+/// kiddo returns equal distances in. Returns (densities, neighbours row-major N × k) with
+/// k = min(K, N − 1).
 pub fn densities(points: &[[f32; 3]], k: usize) -> (Vec<f32>, Vec<u32>) {
     let n = points.len();
     if n == 0 {
@@ -87,25 +160,13 @@ pub fn densities(points: &[[f32; 3]], k: usize) -> (Vec<f32>, Vec<u32>) {
         return (vec![f32::INFINITY; n], Vec::new());
     }
     let tree: ImmutableKdTree<f32, 3> = ImmutableKdTree::new_from_slice_parallel(points).expect("finite points");
-    let q = NonZeroUsize::new(k + 1).expect("k + 1 > 0");
     let rows: Vec<(f32, Vec<u32>)> = points
         .par_iter()
         .enumerate()
         .with_min_len(512)
-        .map(|(i, p)| {
-            let found = tree.query(p).nearest_n::<SquaredEuclidean<f32>>(q).unsorted().execute();
-            // Drop the point itself; with exact duplicates it may not come first.
-            let mut nb: Vec<(f32, u32)> = found.iter().map(|r| (r.distance, r.item)).collect();
-            match nb.iter().position(|&(_, it)| it as usize == i) {
-                Some(pos) => {
-                    nb.remove(pos);
-                }
-                None => {
-                    nb.pop();
-                }
-            }
-            let sum: f64 = nb.iter().map(|&(d2, _)| (d2 as f64).sqrt()).sum();
-            ((1.0 / sum) as f32, nb.into_iter().map(|(_, it)| it).collect())
+        .map(|(i, _)| {
+            let nb = canonical_nearest(&tree, points, i, k);
+            (density_of(&nb), nb.into_iter().map(|(_, it)| it).collect())
         })
         .collect();
     let mut dens = Vec::with_capacity(n);
@@ -115,6 +176,35 @@ pub fn densities(points: &[[f32; 3]], k: usize) -> (Vec<f32>, Vec<u32>) {
         nbrs.extend(nb);
     }
     (dens, nbrs)
+}
+
+/// The first `k` of the other points by (d², index). Asks kiddo for more candidates until
+/// the k-th is strictly closer than every point kiddo left out (kiddo's own distance may
+/// differ from `d2` in the last bits, hence the margin).
+fn canonical_nearest(tree: &ImmutableKdTree<f32, 3>, points: &[[f32; 3]], i: usize, k: usize) -> Vec<(f32, u32)> {
+    let n = points.len();
+    let p = &points[i];
+    let mut m = (k + 1).min(n);
+    loop {
+        let q = NonZeroUsize::new(m).expect("m > 0");
+        let found = tree.query(p).nearest_n::<SquaredEuclidean<f32>>(q).unsorted().execute();
+        let mut nb: Vec<(f32, u32)> = found
+            .iter()
+            .filter(|r| r.item as usize != i)
+            .map(|r| (d2(p, &points[r.item as usize]), r.item as u32))
+            .collect();
+        nb.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        if m == n {
+            nb.truncate(k);
+            return nb;
+        }
+        let left_out = found.iter().map(|r| r.distance).fold(0f32, f32::max) as f64;
+        if nb.len() >= k && left_out > 1e-30 && (nb[k - 1].0 as f64) < left_out * (1.0 - 1e-5) {
+            nb.truncate(k);
+            return nb;
+        }
+        m = (2 * m).min(n);
+    }
 }
 
 /// The `q` quantile (lower value at floor(q·(n−1))) of finite-or-infinite densities.
@@ -130,34 +220,19 @@ pub fn quantile(values: &[f32], q: f64) -> f32 {
 
 /// Search-Then-Query over `points` (already restricted to the radius by the caller).
 pub fn search_then_query(points: &[[f32; 3]], params: &StqParams) -> StqResult {
-    let centres = occupied_centres(points, params);
-    if centres.is_empty() {
+    let occupied: HashSet<(i32, i32, i32)> = voxel_counts(points, params)
+        .into_iter()
+        .filter(|&(_, c)| c >= params.occupancy_min_points)
+        .map(|(k, _)| k)
+        .collect();
+    if occupied.is_empty() {
         return StqResult::default();
     }
-    let grid: ImmutableKdTree<f32, 3> = ImmutableKdTree::new_from_slice(&centres).expect("finite centres");
-    let eps2 = (params.epsilon * params.epsilon) as f32;
-    let occupied: std::collections::HashSet<(i32, i32, i32)> =
-        centres.iter().map(|c| voxel_key(c, params.voxel)).collect();
     let searched: Vec<usize> = points
         .par_iter()
         .enumerate()
         .with_min_len(1024)
-        .filter(|(_, p)| {
-            // A point in an occupied voxel is at most its distance to that voxel's centre from
-            // the nearest centre: when that is already below ε, the tree is not needed.
-            let key = voxel_key(p, params.voxel);
-            if occupied.contains(&key) {
-                let s = params.voxel;
-                let own = [0, 1, 2].map(|a| {
-                    let k = [key.0, key.1, key.2][a];
-                    (p[a] - ((k as f64 + 0.5) * s) as f32).powi(2)
-                });
-                if own[0] + own[1] + own[2] < eps2 {
-                    return true;
-                }
-            }
-            grid.query(*p).nearest_one::<SquaredEuclidean<f32>>().execute().distance < eps2
-        })
+        .filter(|(_, p)| near_occupied(p, params, |v| occupied.contains(v)))
         .map(|(i, _)| i)
         .collect();
     let sub: Vec<[f32; 3]> = searched.iter().map(|&i| points[i]).collect();

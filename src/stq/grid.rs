@@ -1,0 +1,146 @@
+//! A uniform hash grid of point indices with insertion, removal and an exact K-nearest
+//! query, for the incremental sampler: the survivors of Eq. 4 change a little at every
+//! step, and a grid takes those changes in place (kiddo's mutable tree panics when many
+//! points share one coordinate, which projected planes do).
+
+use std::collections::HashMap;
+
+use super::d2;
+
+pub type Cell = [i32; 3];
+
+pub struct PointGrid {
+    cell: f64,
+    cells: HashMap<Cell, Vec<u32>>,
+    len: usize,
+}
+
+impl PointGrid {
+    /// An empty grid of cubic cells with edge `cell` metres. The edge only changes speed:
+    /// a few times the typical K-th neighbour distance is a good choice.
+    pub fn new(cell: f64) -> Self {
+        assert!(cell > 0.0 && cell.is_finite(), "grid cell edge must be positive");
+        PointGrid { cell, cells: HashMap::new(), len: 0 }
+    }
+
+    pub fn cell_edge(&self) -> f64 {
+        self.cell
+    }
+
+    pub fn cell_of(&self, p: &[f32; 3]) -> Cell {
+        p.map(|v| (v as f64 / self.cell).floor() as i32)
+    }
+
+    /// The range of cells a closed ball of `radius` around `p` can touch, inclusive.
+    pub fn cells_of_ball(&self, p: &[f32; 3], radius: f64) -> (Cell, Cell) {
+        let lo = [0, 1, 2].map(|a| ((p[a] as f64 - radius) / self.cell).floor() as i32);
+        let hi = [0, 1, 2].map(|a| ((p[a] as f64 + radius) / self.cell).floor() as i32);
+        (lo, hi)
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    pub fn insert(&mut self, index: u32, p: &[f32; 3]) {
+        self.cells.entry(self.cell_of(p)).or_default().push(index);
+        self.len += 1;
+    }
+
+    /// Removes `indices` (each present once); `points` gives their positions.
+    pub fn remove(&mut self, indices: &[u32], points: &[[f32; 3]]) {
+        let mut by_cell: HashMap<Cell, Vec<u32>> = HashMap::new();
+        for &i in indices {
+            by_cell.entry(self.cell_of(&points[i as usize])).or_default().push(i);
+        }
+        for (cell, mut gone) in by_cell {
+            gone.sort_unstable();
+            let list = self.cells.get_mut(&cell).expect("removed point is in the grid");
+            let before = list.len();
+            list.retain(|i| gone.binary_search(i).is_err());
+            assert_eq!(before - list.len(), gone.len(), "removed points are in the grid once");
+            if list.is_empty() {
+                self.cells.remove(&cell);
+            }
+        }
+        self.len -= indices.len();
+    }
+
+    /// The `k` nearest points to `points[me]` other than `me`, ascending by (d², index):
+    /// the canonical K nearest, whatever order the cells hold them in. Scans cubic shells of
+    /// cells outwards until the k-th is strictly closer than anything outside the shells.
+    pub fn nearest(&self, points: &[[f32; 3]], me: u32, k: usize) -> Vec<(f32, u32)> {
+        let mut best: Vec<(f32, u32)> = Vec::with_capacity(k + 1);
+        if k == 0 {
+            return best;
+        }
+        let p = &points[me as usize];
+        let c = self.cell_of(p);
+        let mut seen = 0usize;
+        let mut r = 0i32;
+        loop {
+            if r == 0 {
+                seen += self.scan(c, points, me, k, &mut best);
+            } else {
+                for i in -r..=r {
+                    for j in -r..=r {
+                        if i.abs() == r || j.abs() == r {
+                            for l in -r..=r {
+                                seen += self.scan([c[0] + i, c[1] + j, c[2] + l], points, me, k, &mut best);
+                            }
+                        } else {
+                            seen += self.scan([c[0] + i, c[1] + j, c[2] - r], points, me, k, &mut best);
+                            seen += self.scan([c[0] + i, c[1] + j, c[2] + r], points, me, k, &mut best);
+                        }
+                    }
+                }
+            }
+            if seen >= self.len {
+                return best;
+            }
+            if best.len() == k {
+                // Every unscanned point lies outside the (2r+1)³ block of cells around c.
+                let gap = (0..3)
+                    .map(|a| {
+                        let lo = (c[a] - r) as f64 * self.cell;
+                        let hi = (c[a] + r + 1) as f64 * self.cell;
+                        (p[a] as f64 - lo).min(hi - p[a] as f64)
+                    })
+                    .fold(f64::INFINITY, f64::min)
+                    - 1e-9;
+                // d2 rounds in f32: a margin keeps "strictly closer" true for the computed values.
+                if gap > 0.0 && (best[k - 1].0 as f64) < gap * gap * (1.0 - 1e-5) {
+                    return best;
+                }
+            }
+            r += 1;
+        }
+    }
+
+    /// Offers the points of one cell to the sorted `best` (at most `k`); returns how many
+    /// points the cell holds.
+    fn scan(&self, cell: Cell, points: &[[f32; 3]], me: u32, k: usize, best: &mut Vec<(f32, u32)>) -> usize {
+        let Some(list) = self.cells.get(&cell) else { return 0 };
+        let p = &points[me as usize];
+        for &j in list {
+            if j == me {
+                continue;
+            }
+            let e = (d2(p, &points[j as usize]), j);
+            if best.len() == k {
+                let last = best[k - 1];
+                if e.0.total_cmp(&last.0).then(e.1.cmp(&last.1)).is_ge() {
+                    continue;
+                }
+                best.pop();
+            }
+            let at = best.partition_point(|b| b.0.total_cmp(&e.0).then(b.1.cmp(&e.1)).is_lt());
+            best.insert(at, e);
+        }
+        list.len()
+    }
+}

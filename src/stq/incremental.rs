@@ -1,0 +1,323 @@
+//! Search-Then-Query over an episode's growing B_t, step by step, recomputing only what the
+//! step's changes can reach. Each step gives exactly the result of [`search_then_query`]
+//! on B_t ∩ radius (same kept points in the same order, same density bits, flags and
+//! threshold); `tests/stq.rs` checks that on every step of several episodes.
+//!
+//! What a step changes, and what is recomputed:
+//! - the radius window moves with the camera: points enter and leave it (a linear pass of
+//!   one f64 distance per point of B_t);
+//! - occupancy counts change only in the voxels of entering/leaving points; Eq. 4 is
+//!   re-tested for entering points and for the window points within reach of a voxel whose
+//!   occupied state flipped;
+//! - the K nearest survivors of a point change only if a survivor was added or removed
+//!   within its K-th neighbour distance: those points (found through the grid cells of the
+//!   changed survivors) and the new survivors are re-queried;
+//! - peak flags (K density lookups per survivor) and the Γ quantile (one select) are
+//!   recomputed over all survivors every step: both are linear passes, cheap next to the
+//!   neighbour queries.
+//!
+//! [`search_then_query`]: super::search_then_query
+
+use std::collections::{HashMap, HashSet};
+
+use rayon::prelude::*;
+
+use super::grid::{Cell, PointGrid};
+use super::{density_of, near_occupied, quantile, voxel_key, within_radius, StqParams, StqResult};
+
+type Voxel = (i32, i32, i32);
+
+pub struct IncrementalStq {
+    params: StqParams,
+    /// B_t in arrival order; indices into it are the point ids.
+    xyz: Vec<[f32; 3]>,
+    in_window: Vec<bool>,
+    /// Window points per occupancy voxel.
+    occupancy: HashMap<Voxel, Vec<u32>>,
+    occupied_voxels: usize,
+    /// Passed Eq. 4 at the last step (implies in the window).
+    searched: Vec<bool>,
+    survivors: PointGrid,
+    /// k = min(K, survivors − 1) of the last step.
+    k: usize,
+    /// Canonical neighbours of each survivor, `params.k` slots per point, first `k` valid.
+    neighbours: Vec<u32>,
+    /// d² of the k-th neighbour.
+    kth: Vec<f32>,
+    density: Vec<f32>,
+}
+
+impl IncrementalStq {
+    pub fn new(params: &StqParams) -> Self {
+        // A first guess at the grid edge; `tune_grid` adapts it to the points.
+        let cell = (params.voxel / 4.0).max(1e-3);
+        IncrementalStq {
+            params: params.clone(),
+            xyz: Vec::new(),
+            in_window: Vec::new(),
+            occupancy: HashMap::new(),
+            occupied_voxels: 0,
+            searched: Vec::new(),
+            survivors: PointGrid::new(cell),
+            k: 0,
+            neighbours: Vec::new(),
+            kth: Vec::new(),
+            density: Vec::new(),
+        }
+    }
+
+    /// B_t so far: the indices of [`StqResult::keep`] point into it.
+    pub fn points(&self) -> &[[f32; 3]] {
+        &self.xyz
+    }
+
+    /// Adds the step's new points (B_t = B_{t−1} ∪ new) and samples B_t within the radius
+    /// of `centre`. `keep` holds indices into [`Self::points`], ascending.
+    pub fn step(&mut self, new_points: &[[f32; 3]], centre: [f64; 3]) -> StqResult {
+        let kk = self.params.k;
+        let n = self.xyz.len() + new_points.len();
+        assert!(n <= u32::MAX as usize, "B_t indices fit in u32");
+        self.xyz.extend_from_slice(new_points);
+        self.in_window.resize(n, false);
+        self.searched.resize(n, false);
+        self.neighbours.resize(n * kk, 0);
+        self.kth.resize(n, 0.0);
+        self.density.resize(n, 0.0);
+
+        let (entering, leaving) = self.move_window(&centre);
+        let flipped = self.update_occupancy(&entering, &leaving);
+        let (added, removed) = self.update_search(&entering, &leaving, &flipped);
+        self.update_neighbours(&added, &removed);
+        self.sample()
+    }
+
+    /// Points that enter and leave the window, ascending.
+    fn move_window(&mut self, centre: &[f64; 3]) -> (Vec<u32>, Vec<u32>) {
+        let radius = self.params.radius;
+        let changed: Vec<u32> = (0..self.xyz.len())
+            .into_par_iter()
+            .with_min_len(4096)
+            .filter(|&i| within_radius(&self.xyz[i], centre, radius) != self.in_window[i])
+            .map(|i| i as u32)
+            .collect();
+        let (entering, leaving): (Vec<u32>, Vec<u32>) = changed.iter().partition(|&&i| !self.in_window[i as usize]);
+        for &i in &changed {
+            self.in_window[i as usize] = !self.in_window[i as usize];
+        }
+        (entering, leaving)
+    }
+
+    /// Updates the voxels' window points; returns the voxels whose occupied state flipped.
+    fn update_occupancy(&mut self, entering: &[u32], leaving: &[u32]) -> Vec<Voxel> {
+        let s = self.params.voxel;
+        let min = self.params.occupancy_min_points as usize;
+        let mut before: HashMap<Voxel, usize> = HashMap::new();
+        let mut gone: HashMap<Voxel, Vec<u32>> = HashMap::new();
+        for &i in leaving {
+            gone.entry(voxel_key(&self.xyz[i as usize], s)).or_default().push(i);
+        }
+        for (v, mut ids) in gone {
+            ids.sort_unstable();
+            let list = self.occupancy.get_mut(&v).expect("a leaving point is in its voxel");
+            before.entry(v).or_insert(list.len());
+            list.retain(|i| ids.binary_search(i).is_err());
+        }
+        for &i in entering {
+            let v = voxel_key(&self.xyz[i as usize], s);
+            let list = self.occupancy.entry(v).or_default();
+            before.entry(v).or_insert(list.len());
+            list.push(i);
+        }
+        let mut flipped = Vec::new();
+        for (v, old) in before {
+            let now = self.occupancy.get(&v).map_or(0, Vec::len);
+            if now == 0 {
+                self.occupancy.remove(&v);
+            }
+            if (old >= min) != (now >= min) {
+                if now >= min {
+                    self.occupied_voxels += 1;
+                } else {
+                    self.occupied_voxels -= 1;
+                }
+                flipped.push(v);
+            }
+        }
+        flipped.sort_unstable();
+        flipped
+    }
+
+    /// Re-tests Eq. 4 where it can have changed; returns the survivors added and removed,
+    /// ascending.
+    fn update_search(&mut self, entering: &[u32], leaving: &[u32], flipped: &[Voxel]) -> (Vec<u32>, Vec<u32>) {
+        let params = &self.params;
+        let reach = (params.epsilon / params.voxel + 0.5).floor() as i32 + 1;
+        let mut dirty: HashSet<Voxel> = HashSet::new();
+        for v in flipped {
+            for i in -reach..=reach {
+                for j in -reach..=reach {
+                    for k in -reach..=reach {
+                        let w = (v.0 + i, v.1 + j, v.2 + k);
+                        if self.occupancy.contains_key(&w) {
+                            dirty.insert(w);
+                        }
+                    }
+                }
+            }
+        }
+        let mut retest: Vec<u32> = entering.to_vec();
+        for v in &dirty {
+            retest.extend_from_slice(&self.occupancy[v]);
+        }
+        retest.sort_unstable();
+        retest.dedup();
+        let min = params.occupancy_min_points as usize;
+        let occupancy = &self.occupancy;
+        let occupied = |v: &Voxel| occupancy.get(v).is_some_and(|l| l.len() >= min);
+        let status: Vec<bool> = retest
+            .par_iter()
+            .with_min_len(1024)
+            .map(|&i| near_occupied(&self.xyz[i as usize], params, occupied))
+            .collect();
+        let mut added = Vec::new();
+        let mut removed: Vec<u32> = leaving.iter().copied().filter(|&i| self.searched[i as usize]).collect();
+        for (&i, &now) in retest.iter().zip(&status) {
+            let was = self.searched[i as usize];
+            if now && !was {
+                added.push(i);
+            } else if was && !now {
+                removed.push(i);
+            }
+        }
+        removed.sort_unstable();
+        for &i in &added {
+            self.searched[i as usize] = true;
+        }
+        for &i in &removed {
+            self.searched[i as usize] = false;
+        }
+        (added, removed)
+    }
+
+    /// Updates the survivor grid and re-queries the K nearest of every survivor whose
+    /// neighbour set the changes can reach.
+    fn update_neighbours(&mut self, added: &[u32], removed: &[u32]) {
+        self.survivors.remove(removed, &self.xyz);
+        for &i in added {
+            self.survivors.insert(i, &self.xyz[i as usize]);
+        }
+        let n = self.survivors.len();
+        let k = if n == 0 { 0 } else { self.params.k.min(n - 1) };
+        let all: Vec<u32> = self.survivor_ids();
+        self.tune_grid(&all, k);
+        let requery: Vec<u32> = if k != self.k {
+            all
+        } else if added.is_empty() && removed.is_empty() {
+            Vec::new()
+        } else {
+            let changed: HashSet<Cell> =
+                added.iter().chain(removed).map(|&i| self.survivors.cell_of(&self.xyz[i as usize])).collect();
+            let is_added: HashSet<u32> = added.iter().copied().collect();
+            all.into_par_iter()
+                .with_min_len(4096)
+                .filter(|i| is_added.contains(i) || self.reaches_changed(*i, &changed))
+                .collect()
+        };
+        self.k = k;
+        let kk = self.params.k;
+        let rows: Vec<(u32, Vec<(f32, u32)>)> =
+            requery.into_par_iter().with_min_len(256).map(|i| (i, self.survivors.nearest(&self.xyz, i, k))).collect();
+        for (i, nb) in rows {
+            let i = i as usize;
+            self.density[i] = density_of(&nb);
+            self.kth[i] = nb.last().map_or(0.0, |e| e.0);
+            for (slot, &(_, j)) in self.neighbours[i * kk..].iter_mut().zip(&nb) {
+                *slot = j;
+            }
+        }
+    }
+
+    /// Rebuilds the survivor grid when its cell edge is far from 1.5× the typical K-th
+    /// neighbour distance (the median over a fixed sample of survivors): then most queries
+    /// end after the 27 cells around the point. B_t densifies as steps re-observe surfaces,
+    /// so the best edge shrinks over an episode. Only speed depends on the edge.
+    fn tune_grid(&mut self, ids: &[u32], k: usize) {
+        if k == 0 || ids.is_empty() {
+            return;
+        }
+        let stride = ids.len().div_ceil(64);
+        let mut kth: Vec<f64> = ids
+            .par_iter()
+            .step_by(stride)
+            .map(|&i| self.survivors.nearest(&self.xyz, i, k).last().map_or(0.0, |e| (e.0 as f64).sqrt()))
+            .collect();
+        kth.sort_by(|a, b| a.total_cmp(b));
+        let target = (1.5 * kth[kth.len() / 2]).max(1e-4);
+        let edge = self.survivors.cell_edge();
+        if edge > 2.0 * target || edge < 0.5 * target {
+            let mut grid = PointGrid::new(target);
+            for &i in ids {
+                grid.insert(i, &self.xyz[i as usize]);
+            }
+            self.survivors = grid;
+        }
+    }
+
+    /// Whether a changed survivor's cell meets the closed ball of survivor `i`'s K-th
+    /// neighbour distance: only then can its K nearest have changed (a removed neighbour
+    /// or a newcomer closer than the K-th both lie in that ball).
+    fn reaches_changed(&self, i: u32, changed: &HashSet<Cell>) -> bool {
+        let p = &self.xyz[i as usize];
+        let radius = (self.kth[i as usize] as f64).sqrt() * (1.0 + 1e-6) + 1e-9;
+        let (lo, hi) = self.survivors.cells_of_ball(p, radius);
+        let cells: i64 = (0..3).map(|a| (hi[a] - lo[a] + 1) as i64).product();
+        if cells > changed.len() as i64 {
+            return changed.iter().any(|c| (0..3).all(|a| lo[a] <= c[a] && c[a] <= hi[a]));
+        }
+        for x in lo[0]..=hi[0] {
+            for y in lo[1]..=hi[1] {
+                for z in lo[2]..=hi[2] {
+                    if changed.contains(&[x, y, z]) {
+                        return true;
+                    }
+                }
+            }
+        }
+        false
+    }
+
+    fn survivor_ids(&self) -> Vec<u32> {
+        (0..self.xyz.len()).into_par_iter().with_min_len(4096).filter(|&i| self.searched[i]).map(|i| i as u32).collect()
+    }
+
+    /// Γ ∪ Λ over the current survivors.
+    fn sample(&self) -> StqResult {
+        if self.occupied_voxels == 0 {
+            return StqResult::default();
+        }
+        let ids = self.survivor_ids();
+        let dens: Vec<f32> = ids.iter().map(|&i| self.density[i as usize]).collect();
+        let threshold = quantile(&dens, self.params.density_quantile);
+        let (k, kk) = (self.k, self.params.k);
+        let flags: Vec<(bool, bool)> = ids
+            .par_iter()
+            .with_min_len(4096)
+            .map(|&i| {
+                let i = i as usize;
+                let d = self.density[i];
+                let peak = self.neighbours[i * kk..i * kk + k].iter().all(|&j| d >= self.density[j as usize]);
+                (d >= threshold, peak)
+            })
+            .collect();
+        let mut out = StqResult { searched: ids.len(), threshold, ..StqResult::default() };
+        for ((&i, &d), &(dense, peak)) in ids.iter().zip(&dens).zip(&flags) {
+            if dense || peak {
+                out.keep.push(i as usize);
+                out.density.push(d);
+                out.dense.push(dense);
+                out.peak.push(peak);
+            }
+        }
+        out
+    }
+}
