@@ -1,5 +1,6 @@
 //! `stq` stage (`point_cloud`, with the cameras of `trajectories` → `primitives`):
-//! Search-Then-Query sampling of B_t at every step (paper Eq. 4–5).
+//! Search-Then-Query sampling of B_t at every step (paper Eq. 4–5), incrementally per
+//! episode (`stq::IncrementalStq`: each step costs about its new points, not all of B_t).
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -12,16 +13,23 @@ use crate::dataset::trajectories::read_step_context;
 use crate::dataset::{self, column, open_part, PartWriter};
 use crate::pipeline::{PipelineConfig, ShardContext, ShardOutput, Stage, StageName};
 use crate::progress::Progress;
-use crate::stq::{search_then_query, StqParams};
+use crate::stq::{IncrementalStq, StqParams};
 
 pub struct StqStage;
 
-/// An episode's accumulated points: B_t grows step by step.
-#[derive(Default)]
+/// An episode's accumulated points: B_t grows step by step. Positions live in the sampler;
+/// `new` holds the current step's until it is sampled.
 struct Accumulated {
-    xyz: Vec<[f32; 3]>,
+    sampler: IncrementalStq,
+    new: Vec<[f32; 3]>,
     rgb: Vec<[u8; 3]>,
     step: Vec<u32>,
+}
+
+impl Accumulated {
+    fn new(params: &StqParams) -> Self {
+        Accumulated { sampler: IncrementalStq::new(params), new: Vec::new(), rgb: Vec::new(), step: Vec::new() }
+    }
 }
 
 impl Stage for StqStage {
@@ -60,11 +68,11 @@ impl Stage for StqStage {
         ]);
 
         let reader = open_part(pc_path, dataset::spec("point_cloud")?, 1 << 16)?;
-        let mut acc = Accumulated::default();
+        let mut acc = Accumulated::new(params);
         let mut current: Option<(String, u32)> = None;
         let mut row = 0usize;
         let finish_step = |key: &(String, u32),
-                           acc: &Accumulated,
+                           acc: &mut Accumulated,
                            writer: &mut PartWriter,
                            stats: &mut BTreeMap<String, u64>|
          -> Result<()> {
@@ -77,7 +85,7 @@ impl Stage for StqStage {
                     traj_path.display()
                 )
             })?;
-            sample_step(key, centre, acc, params, writer, stats)
+            sample_step(key, centre, acc, writer, stats)
         };
         for batch in reader {
             let batch = batch?;
@@ -100,10 +108,10 @@ impl Stage for StqStage {
                         if (id, step) < (c.0.as_str(), c.1) {
                             bail!("{}: row {row}: rows are not sorted by (episode_id, step)", pc_path.display());
                         }
-                        finish_step(&c, &acc, &mut writer, &mut stats)?;
+                        finish_step(&c, &mut acc, &mut writer, &mut stats)?;
                         progress.inc(1);
                         if c.0 != id {
-                            acc = Accumulated::default();
+                            acc = Accumulated::new(params);
                         }
                     }
                     current = Some((id.to_string(), step));
@@ -112,14 +120,14 @@ impl Stage for StqStage {
                 if p.iter().any(|v| !v.is_finite()) {
                     bail!("{}: row {row}: point is not finite", pc_path.display());
                 }
-                acc.xyz.push(p);
+                acc.new.push(p);
                 acc.rgb.push([r.value(i), g.value(i), b.value(i)]);
                 acc.step.push(step);
                 row += 1;
             }
         }
         if let Some(c) = current.take() {
-            finish_step(&c, &acc, &mut writer, &mut stats)?;
+            finish_step(&c, &mut acc, &mut writer, &mut stats)?;
             progress.inc(1);
         }
         progress.finish();
@@ -131,30 +139,20 @@ impl Stage for StqStage {
 fn sample_step(
     key: &(String, u32),
     centre: &[f64; 3],
-    acc: &Accumulated,
-    params: &StqParams,
+    acc: &mut Accumulated,
     writer: &mut PartWriter,
     stats: &mut BTreeMap<String, u64>,
 ) -> Result<()> {
-    let r2 = params.radius * params.radius;
-    let within: Vec<usize> = (0..acc.xyz.len())
-        .filter(|&i| {
-            let p = acc.xyz[i];
-            let d2 = (p[0] as f64 - centre[0]).powi(2)
-                + (p[1] as f64 - centre[1]).powi(2)
-                + (p[2] as f64 - centre[2]).powi(2);
-            d2 <= r2
-        })
-        .collect();
-    let pts: Vec<[f32; 3]> = within.iter().map(|&i| acc.xyz[i]).collect();
-    let res = search_then_query(&pts, params);
+    let res = acc.sampler.step(&acc.new, *centre);
+    acc.new.clear();
+    let xyz = acc.sampler.points();
     *stats.get_mut("steps").expect("key") += 1;
     *stats.get_mut("searched").expect("key") += res.searched as u64;
     *stats.get_mut("dense").expect("key") += res.dense.iter().filter(|&&d| d).count() as u64;
     *stats.get_mut("peak").expect("key") += res.peak.iter().filter(|&&d| d).count() as u64;
-    let idx: Vec<usize> = res.keep.iter().map(|&k| within[k]).collect();
+    let idx = &res.keep;
     let n = idx.len();
-    let f = |c: usize| -> ArrayRef { Arc::new(Float32Array::from_iter_values(idx.iter().map(|&i| acc.xyz[i][c]))) };
+    let f = |c: usize| -> ArrayRef { Arc::new(Float32Array::from_iter_values(idx.iter().map(|&i| xyz[i][c]))) };
     let u = |c: usize| -> ArrayRef { Arc::new(UInt8Array::from_iter_values(idx.iter().map(|&i| acc.rgb[i][c]))) };
     let columns: Vec<ArrayRef> = vec![
         Arc::new(StringArray::from(vec![key.0.as_str(); n])),
