@@ -19,6 +19,7 @@ bench:
 	$(CARGO) bench --locked --bench simulator
 	$(CARGO) bench --locked --bench splat
 	$(CARGO) bench --locked --bench clip
+	$(CARGO) bench --locked --bench stq
 
 clean:
 	rm -rf out

@@ -46,6 +46,28 @@ impl PointGrid {
         self.len == 0
     }
 
+    /// Calls `f` with the points of every non-empty cell in the inclusive box `lo..=hi`, until
+    /// it returns true; returns whether it did. Walks the box or the grid's cells, whichever
+    /// is smaller.
+    pub fn any_in_box(&self, lo: Cell, hi: Cell, mut f: impl FnMut(&[u32]) -> bool) -> bool {
+        let cells: i64 = (0..3).map(|a| (hi[a] as i64 - lo[a] as i64 + 1).max(0)).product();
+        if cells > self.cells.len() as i64 {
+            return self.cells.iter().any(|(c, list)| (0..3).all(|a| lo[a] <= c[a] && c[a] <= hi[a]) && f(list));
+        }
+        for x in lo[0]..=hi[0] {
+            for y in lo[1]..=hi[1] {
+                for z in lo[2]..=hi[2] {
+                    if let Some(list) = self.cells.get(&[x, y, z]) {
+                        if f(list) {
+                            return true;
+                        }
+                    }
+                }
+            }
+        }
+        false
+    }
+
     pub fn insert(&mut self, index: u32, p: &[f32; 3]) {
         self.cells.entry(self.cell_of(p)).or_default().push(index);
         self.len += 1;

@@ -9,9 +9,10 @@
 //! - occupancy counts change only in the voxels of entering/leaving points; Eq. 4 is
 //!   re-tested for entering points and for the window points within reach of a voxel whose
 //!   occupied state flipped;
-//! - the K nearest survivors of a point change only if a survivor was added or removed
-//!   within its K-th neighbour distance: those points (found through the grid cells of the
-//!   changed survivors) and the new survivors are re-queried;
+//! - the K nearest survivors of a point change only if one of them was removed (then it is
+//!   re-queried, like the new survivors) or a new survivor is closer than its K-th
+//!   neighbour (then the newcomers, found in a grid of this step's new survivors, are
+//!   merged into its list);
 //! - peak flags (K density lookups per survivor) and the Γ quantile (one select) are
 //!   recomputed over all survivors every step: both are linear passes, cheap next to the
 //!   neighbour queries.
@@ -22,7 +23,7 @@ use std::collections::{HashMap, HashSet};
 
 use rayon::prelude::*;
 
-use super::grid::{Cell, PointGrid};
+use super::grid::PointGrid;
 use super::{density_of, near_occupied, quantile, voxel_key, within_radius, StqParams, StqResult};
 
 type Voxel = (i32, i32, i32);
@@ -199,8 +200,10 @@ impl IncrementalStq {
         (added, removed)
     }
 
-    /// Updates the survivor grid and re-queries the K nearest of every survivor whose
-    /// neighbour set the changes can reach.
+    /// Updates the survivor grid and the K nearest of every survivor whose neighbour set the
+    /// changes can reach: new survivors and those that lost a neighbour are re-queried;
+    /// those with a newcomer within their K-th distance merge the newcomers into their list
+    /// (the K nearest of S ∪ A are the K nearest of (K nearest of S) ∪ A).
     fn update_neighbours(&mut self, added: &[u32], removed: &[u32]) {
         self.survivors.remove(removed, &self.xyz);
         for &i in added {
@@ -210,23 +213,37 @@ impl IncrementalStq {
         let k = if n == 0 { 0 } else { self.params.k.min(n - 1) };
         let all: Vec<u32> = self.survivor_ids();
         self.tune_grid(&all, k);
-        let requery: Vec<u32> = if k != self.k {
-            all
+        let kk = self.params.k;
+        let rows: Vec<(u32, Vec<(f32, u32)>)> = if k != self.k {
+            all.into_par_iter().with_min_len(256).map(|i| (i, self.survivors.nearest(&self.xyz, i, k))).collect()
         } else if added.is_empty() && removed.is_empty() {
             Vec::new()
         } else {
-            let changed: HashSet<Cell> =
-                added.iter().chain(removed).map(|&i| self.survivors.cell_of(&self.xyz[i as usize])).collect();
-            let is_added: HashSet<u32> = added.iter().copied().collect();
+            let mut is_added = vec![false; self.xyz.len()];
+            for &i in added {
+                is_added[i as usize] = true;
+            }
+            let mut is_removed = vec![false; self.xyz.len()];
+            for &i in removed {
+                is_removed[i as usize] = true;
+            }
+            let mut newcomers = PointGrid::new(self.survivors.cell_edge());
+            for &i in added {
+                newcomers.insert(i, &self.xyz[i as usize]);
+            }
+            let old = self.k;
             all.into_par_iter()
-                .with_min_len(4096)
-                .filter(|i| is_added.contains(i) || self.reaches_changed(*i, &changed))
+                .with_min_len(1024)
+                .filter_map(|i| {
+                    let list = &self.neighbours[i as usize * kk..i as usize * kk + old];
+                    if is_added[i as usize] || (!removed.is_empty() && list.iter().any(|&j| is_removed[j as usize])) {
+                        return Some((i, self.survivors.nearest(&self.xyz, i, k)));
+                    }
+                    self.merge_newcomers(i, &newcomers).map(|nb| (i, nb))
+                })
                 .collect()
         };
         self.k = k;
-        let kk = self.params.k;
-        let rows: Vec<(u32, Vec<(f32, u32)>)> =
-            requery.into_par_iter().with_min_len(256).map(|i| (i, self.survivors.nearest(&self.xyz, i, k))).collect();
         for (i, nb) in rows {
             let i = i as usize;
             self.density[i] = density_of(&nb);
@@ -237,10 +254,47 @@ impl IncrementalStq {
         }
     }
 
-    /// Rebuilds the survivor grid when its cell edge is far from 1.5× the typical K-th
-    /// neighbour distance (the median over a fixed sample of survivors): then most queries
-    /// end after the 27 cells around the point. B_t densifies as steps re-observe surfaces,
-    /// so the best edge shrinks over an episode. Only speed depends on the edge.
+    /// The K nearest of survivor `i` with this step's newcomers merged in, or None when no
+    /// newcomer is within its K-th distance (a newcomer that enters the list has d² at most
+    /// the old K-th, so it lies in that closed ball).
+    fn merge_newcomers(&self, i: u32, newcomers: &PointGrid) -> Option<Vec<(f32, u32)>> {
+        let (k, kk) = (self.k, self.params.k);
+        if k == 0 {
+            return None;
+        }
+        let p = &self.xyz[i as usize];
+        let kth = self.kth[i as usize];
+        let last = self.neighbours[i as usize * kk + k - 1];
+        let radius = (kth as f64).sqrt() * (1.0 + 1e-6) + 1e-9;
+        let (lo, hi) = newcomers.cells_of_ball(p, radius);
+        let mut fresh: Vec<(f32, u32)> = Vec::new();
+        newcomers.any_in_box(lo, hi, |list| {
+            for &j in list {
+                let e = (super::d2(p, &self.xyz[j as usize]), j);
+                if e.0.total_cmp(&kth).then(e.1.cmp(&last)).is_lt() {
+                    fresh.push(e);
+                }
+            }
+            false
+        });
+        if fresh.is_empty() {
+            return None;
+        }
+        let mut nb: Vec<(f32, u32)> = self.neighbours[i as usize * kk..i as usize * kk + k]
+            .iter()
+            .map(|&j| (super::d2(p, &self.xyz[j as usize]), j))
+            .chain(fresh)
+            .collect();
+        nb.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        nb.truncate(k);
+        Some(nb)
+    }
+
+    /// Rebuilds the survivor grid when its cell edge is off by more than 2× from 1.5× the
+    /// typical K-th neighbour distance (the median over a fixed sample of survivors): then
+    /// most queries end after the 27 cells around the point. B_t densifies as steps
+    /// re-observe surfaces, so the best edge shrinks over an episode. Only speed depends on
+    /// the edge (a tighter band measured slower on the default episode: more cells).
     fn tune_grid(&mut self, ids: &[u32], k: usize) {
         if k == 0 || ids.is_empty() {
             return;
@@ -261,29 +315,6 @@ impl IncrementalStq {
             }
             self.survivors = grid;
         }
-    }
-
-    /// Whether a changed survivor's cell meets the closed ball of survivor `i`'s K-th
-    /// neighbour distance: only then can its K nearest have changed (a removed neighbour
-    /// or a newcomer closer than the K-th both lie in that ball).
-    fn reaches_changed(&self, i: u32, changed: &HashSet<Cell>) -> bool {
-        let p = &self.xyz[i as usize];
-        let radius = (self.kth[i as usize] as f64).sqrt() * (1.0 + 1e-6) + 1e-9;
-        let (lo, hi) = self.survivors.cells_of_ball(p, radius);
-        let cells: i64 = (0..3).map(|a| (hi[a] - lo[a] + 1) as i64).product();
-        if cells > changed.len() as i64 {
-            return changed.iter().any(|c| (0..3).all(|a| lo[a] <= c[a] && c[a] <= hi[a]));
-        }
-        for x in lo[0]..=hi[0] {
-            for y in lo[1]..=hi[1] {
-                for z in lo[2]..=hi[2] {
-                    if changed.contains(&[x, y, z]) {
-                        return true;
-                    }
-                }
-            }
-        }
-        false
     }
 
     fn survivor_ids(&self) -> Vec<u32> {
