@@ -1,6 +1,8 @@
 //! Search-Then-Query against an O(N²) brute force on 2,000 points, and the incremental
 //! sampler against the from-scratch one on every step of synthetic and simulated episodes.
 
+mod common;
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use unitedvln::pipeline::PipelineConfig;
@@ -231,4 +233,114 @@ fn incremental_matches_from_scratch_on_a_simulated_episode() {
     let params = StqParams { radius: 4.0, occupancy_min_points: 2, ..cfg.stq.clone() };
     let results = check_episode(&steps, &params);
     assert!(results.iter().all(|r| r.keep.len() > 100), "every step keeps primitives");
+}
+
+/// The `stq` and `gaussians` stages on the tiny pipeline (two episodes, a 3 m radius):
+/// every step's P′_t, read back from the interval rows, is the from-scratch sample of that
+/// step's B_t, and the step's Gaussians are the initialiser's output on it; each row is a
+/// run of steps, so the files hold fewer rows than Σ_t |P′_t|.
+#[test]
+fn stages_store_every_step_as_intervals_equal_to_from_scratch() {
+    use std::collections::BTreeMap;
+
+    use arrow::array::{Array, BooleanArray, FixedSizeListArray, Float32Array, StringArray, UInt32Array};
+    use unitedvln::dataset::intervals::for_each_step;
+    use unitedvln::dataset::{self, column, read_part};
+    use unitedvln::gaussians::GaussianInitialiser;
+
+    let dir = tempfile::tempdir().unwrap();
+    let toml = common::TINY
+        .replace(
+            r#"stages = ["episodes", "simulate", "project", "encode", "stq", "gaussians", "render", "quality", "targets"]"#,
+            r#"stages = ["episodes", "simulate", "project", "stq", "gaussians"]"#,
+        )
+        .replace("episodes_per_scene = 1", "episodes_per_scene = 2")
+        .replace("[stq]\n", "[stq]\nradius = 3.0\n");
+    assert!(toml.contains("radius = 3.0") && toml.contains("episodes_per_scene = 2"));
+    let p = common::write_pipeline(dir.path(), "tiny.toml", &toml);
+    let out = dir.path().join("out");
+    common::ok(&common::unitedvln(&["run", p.to_str().unwrap(), "--out", out.to_str().unwrap()]));
+    let cfg = PipelineConfig::parse(&toml, "tiny.toml").unwrap();
+    let part = |name: &str| out.join(name).join("part-00000-of-00001.parquet");
+
+    // B per episode in point_cloud order, with the step of each point.
+    let pc = part("point_cloud");
+    let mut b: BTreeMap<String, Vec<(u32, [f32; 3])>> = BTreeMap::new();
+    for batch in read_part(&pc, dataset::spec("point_cloud").unwrap()).unwrap() {
+        let ids = column::<StringArray>(&batch, "episode_id", &pc).unwrap();
+        let steps = column::<UInt32Array>(&batch, "step", &pc).unwrap();
+        let xyz = ["x", "y", "z"].map(|c| column::<Float32Array>(&batch, c, &pc).unwrap().clone());
+        for i in 0..batch.num_rows() {
+            let p = [xyz[0].value(i), xyz[1].value(i), xyz[2].value(i)];
+            b.entry(ids.value(i).to_string()).or_default().push((steps.value(i), p));
+        }
+    }
+    assert_eq!(b.len(), 2);
+    let cameras: BTreeMap<(String, u32), [f64; 3]> =
+        unitedvln::dataset::trajectories::read_step_context(&part("trajectories"))
+            .unwrap()
+            .into_iter()
+            .map(|s| {
+                let t = s.views[0].1.translation;
+                ((s.episode_id, s.step), [t.x, t.y, t.z])
+            })
+            .collect();
+
+    // From scratch, per step.
+    let mut want: BTreeMap<(String, u32), (Vec<u32>, StqResult, Vec<[f32; 3]>)> = BTreeMap::new();
+    let mut exits = false;
+    for ((id, step), centre) in &cameras {
+        let all: Vec<[f32; 3]> = b[id].iter().filter(|(s, _)| s <= step).map(|e| e.1).collect();
+        let within: Vec<usize> = (0..all.len()).filter(|&i| within_radius(&all[i], centre, cfg.stq.radius)).collect();
+        exits |= within.len() < all.len();
+        let pts: Vec<[f32; 3]> = within.iter().map(|&i| all[i]).collect();
+        let res = search_then_query(&pts, &cfg.stq);
+        let points: Vec<u32> = res.keep.iter().map(|&k| within[k] as u32).collect();
+        let xyz = points.iter().map(|&i| all[i as usize]).collect();
+        want.insert((id.clone(), *step), (points, res, xyz));
+    }
+    assert!(exits, "points leave the 3 m window");
+
+    let mut seen = 0;
+    let mut stored_rows = 0;
+    let prim = part("primitives");
+    for_each_step(&prim, "primitives", |id, step, rows| {
+        let (points, res, xyz) = &want[&(id.to_string(), step)];
+        let got = column::<UInt32Array>(rows, "point", &prim)?.values().to_vec();
+        assert_eq!(&got, points, "{id} step {step}: points");
+        let dens = column::<Float32Array>(rows, "density", &prim)?;
+        assert!(dens.values().iter().zip(&res.density).all(|(a, b)| a.to_bits() == b.to_bits()), "{id} {step}");
+        let flag =
+            |c: &str| column::<BooleanArray>(rows, c, &prim).unwrap().iter().map(|v| v.unwrap()).collect::<Vec<_>>();
+        assert_eq!(flag("dense"), res.dense, "{id} step {step}: dense");
+        assert_eq!(flag("peak"), res.peak, "{id} step {step}: peak");
+        let x = column::<Float32Array>(rows, "x", &prim)?;
+        assert!(xyz.iter().zip(x.values()).all(|(p, &v)| p[0] == v), "{id} step {step}: positions");
+        seen += 1;
+        Ok(())
+    })
+    .unwrap();
+    assert_eq!(seen, want.values().filter(|w| !w.0.is_empty()).count(), "every step with primitives is read back");
+    for batch in read_part(&prim, dataset::spec("primitives").unwrap()).unwrap() {
+        stored_rows += batch.num_rows();
+    }
+    let total: usize = want.values().map(|w| w.0.len()).sum();
+    assert!(stored_rows < total, "{stored_rows} interval rows for {total} per-step rows");
+
+    let gauss = part("gaussians");
+    let mut g_seen = 0;
+    for_each_step(&gauss, "gaussians", |id, step, rows| {
+        let (points, _, xyz) = &want[&(id.to_string(), step)];
+        assert_eq!(column::<UInt32Array>(rows, "point", &gauss)?.values().to_vec(), *points);
+        let colours = vec![[0u8; 3]; xyz.len()];
+        let p = cfg.gaussians.initialise(xyz, &colours);
+        let scale = column::<FixedSizeListArray>(rows, "scale", &gauss)?;
+        let s = scale.values().as_any().downcast_ref::<Float32Array>().unwrap();
+        let want_s: Vec<f32> = p.scales.iter().flatten().copied().collect();
+        assert!(s.values().iter().zip(&want_s).all(|(a, b)| a.to_bits() == b.to_bits()), "{id} step {step}: scales");
+        g_seen += 1;
+        Ok(())
+    })
+    .unwrap();
+    assert_eq!(g_seen, seen);
 }

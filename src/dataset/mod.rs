@@ -1,6 +1,7 @@
 //! Datasets: their schemas and the Parquet reading and writing every stage shares.
 
 pub mod arrays;
+pub mod intervals;
 pub mod io;
 pub mod schema;
 pub mod temporary;

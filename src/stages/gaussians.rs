@@ -1,14 +1,18 @@
 //! `gaussians` stage (`primitives` → `gaussians`): one image Gaussian per primitive, its
-//! rotation, scale and opacity from the configured initialiser.
+//! rotation, scale and opacity from the configured initialiser. The initialiser runs on
+//! each step's whole P′_t (the analytic scale depends on a primitive's nearest neighbours
+//! in P′_t); the output is stored as step intervals, so a Gaussian whose parameters do not
+//! change from one step to the next is stored once.
 
 use std::path::Path;
 use std::sync::Arc;
 
 use anyhow::{bail, Result};
-use arrow::array::{ArrayRef, FixedSizeListArray, Float32Array, RecordBatch, StringArray, UInt32Array, UInt8Array};
+use arrow::array::{ArrayRef, FixedSizeListArray, Float32Array, RecordBatch, UInt32Array, UInt8Array};
 
 use crate::dataset::arrays::{fixed_size_list, spec_type};
-use crate::dataset::{self, column, open_part, PartWriter};
+use crate::dataset::intervals::IntervalWriter;
+use crate::dataset::{self, column, PartWriter};
 use crate::gaussians::GaussianInitialiser;
 use crate::pipeline::{PipelineConfig, ShardContext, ShardOutput, Stage, StageName};
 use crate::progress::Progress;
@@ -16,57 +20,9 @@ use crate::render::splat::Gaussians;
 
 pub struct GaussiansStage;
 
-/// Calls `f(episode_id, step, rows)` for each (episode, step) group of a part whose rows
-/// are sorted by them; the batches of one group are concatenated.
-pub fn for_each_step(
-    path: &Path,
-    dataset_name: &str,
-    mut f: impl FnMut(&str, u32, &RecordBatch) -> Result<()>,
-) -> Result<()> {
-    let spec = dataset::spec(dataset_name)?;
-    let reader = open_part(path, spec, 1 << 16)?;
-    let mut group: Vec<RecordBatch> = Vec::new();
-    let mut key: Option<(String, u32)> = None;
-    let mut flush = |key: &Option<(String, u32)>, group: &mut Vec<RecordBatch>| -> Result<()> {
-        if let Some((id, step)) = key {
-            if !group.is_empty() {
-                let schema = group[0].schema();
-                let all = arrow::compute::concat_batches(&schema, group.iter())?;
-                f(id, *step, &all)?;
-            }
-        }
-        group.clear();
-        Ok(())
-    };
-    let mut row = 0usize;
-    for batch in reader {
-        let batch = batch?;
-        let ids = column::<StringArray>(&batch, "episode_id", path)?.clone();
-        let steps = column::<UInt32Array>(&batch, "step", path)?.clone();
-        let mut start = 0;
-        for i in 0..batch.num_rows() {
-            let same = key.as_ref().is_some_and(|(id, s)| id == ids.value(i) && *s == steps.value(i));
-            if !same {
-                if i > start {
-                    group.push(batch.slice(start, i - start));
-                }
-                if let Some((id, s)) = &key {
-                    if (ids.value(i), steps.value(i)) < (id.as_str(), *s) {
-                        bail!("{}: row {}: rows are not sorted by (episode_id, step)", path.display(), row + i);
-                    }
-                }
-                flush(&key, &mut group)?;
-                key = Some((ids.value(i).to_string(), steps.value(i)));
-                start = i;
-            }
-        }
-        if batch.num_rows() > start {
-            group.push(batch.slice(start, batch.num_rows() - start));
-        }
-        row += batch.num_rows();
-    }
-    flush(&key, &mut group)
-}
+/// Steps of an interval dataset (`primitives`, `gaussians`) one at a time; the render
+/// stage reads each step's Gaussians through it.
+pub use crate::dataset::intervals::for_each_step;
 
 impl Stage for GaussiansStage {
     fn name(&self) -> StageName {
@@ -87,6 +43,7 @@ impl Stage for GaussiansStage {
         let input = ctx.input(0);
         let spec = dataset::spec("gaussians")?;
         let mut writer = PartWriter::create(&ctx.output, spec, 1 << 20)?;
+        let mut intervals = IntervalWriter::new(&writer)?;
         let mut progress = Progress::new(format!("gaussians {}/{}", ctx.shard, ctx.shards), 0, "steps");
         let mut steps = 0u64;
         for_each_step(input, "primitives", |id, step, batch| {
@@ -101,13 +58,12 @@ impl Stage for GaussiansStage {
                 column::<UInt8Array>(batch, "b", input)?,
             );
             let n = batch.num_rows();
+            let ids = column::<UInt32Array>(batch, "point", input)?.values().to_vec();
             let points: Vec<[f32; 3]> = (0..n).map(|i| [x.value(i), y.value(i), z.value(i)]).collect();
             let colours: Vec<[u8; 3]> = (0..n).map(|i| [r.value(i), g.value(i), b.value(i)]).collect();
             let p = init.initialise(&points, &colours);
             let flat3 = |v: &dyn Fn(usize) -> [f32; 3]| -> Vec<f32> { (0..n).flat_map(v).collect() };
-            let columns: Vec<ArrayRef> = vec![
-                Arc::new(StringArray::from(vec![id; n])),
-                Arc::new(UInt32Array::from(vec![step; n])),
+            let values: Vec<ArrayRef> = vec![
                 fixed_size_list(spec_type(spec, "mean"), Arc::new(Float32Array::from(flat3(&|i| points[i]))))?,
                 fixed_size_list(
                     spec_type(spec, "quat"),
@@ -123,11 +79,12 @@ impl Stage for GaussiansStage {
                     Arc::new(Float32Array::from(flat3(&|i| colours[i].map(|c| c as f32 / 255.0)))),
                 )?,
             ];
-            writer.write(&RecordBatch::try_new(writer.schema(), columns)?)?;
+            intervals.step(&mut writer, id, step, &ids, &values)?;
             steps += 1;
             progress.inc(1);
             Ok(())
         })?;
+        intervals.finish(&mut writer)?;
         progress.finish();
         let info = writer.finish()?;
         Ok(ShardOutput { info, stats: [("steps".to_string(), steps)].into(), device: None })

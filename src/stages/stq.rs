@@ -1,6 +1,8 @@
 //! `stq` stage (`point_cloud`, with the cameras of `trajectories` → `primitives`):
 //! Search-Then-Query sampling of B_t at every step (paper Eq. 4–5), incrementally per
-//! episode (`stq::IncrementalStq`: each step costs about its new points, not all of B_t).
+//! episode (`stq::IncrementalStq`: each step costs about its new points, not all of B_t),
+//! stored as step intervals (`dataset::intervals`: each primitive once per run of steps
+//! with unchanged values).
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -9,6 +11,7 @@ use std::sync::Arc;
 use anyhow::{anyhow, bail, Result};
 use arrow::array::{ArrayRef, BooleanArray, Float32Array, RecordBatch, StringArray, UInt32Array, UInt8Array};
 
+use crate::dataset::intervals::IntervalWriter;
 use crate::dataset::trajectories::read_step_context;
 use crate::dataset::{self, column, open_part, PartWriter};
 use crate::pipeline::{PipelineConfig, ShardContext, ShardOutput, Stage, StageName};
@@ -59,6 +62,7 @@ impl Stage for StqStage {
             .collect();
         let spec = dataset::spec("primitives")?;
         let mut writer = PartWriter::create(&ctx.output, spec, 1 << 20)?;
+        let mut intervals = IntervalWriter::new(&writer)?;
         let mut progress = Progress::new(format!("stq {}/{}", ctx.shard, ctx.shards), cameras.len() as u64, "steps");
         let mut stats = BTreeMap::from([
             ("steps".to_string(), 0u64),
@@ -73,7 +77,7 @@ impl Stage for StqStage {
         let mut row = 0usize;
         let finish_step = |key: &(String, u32),
                            acc: &mut Accumulated,
-                           writer: &mut PartWriter,
+                           out: (&mut PartWriter, &mut IntervalWriter),
                            stats: &mut BTreeMap<String, u64>|
          -> Result<()> {
             let centre = cameras.get(key).ok_or_else(|| {
@@ -85,7 +89,7 @@ impl Stage for StqStage {
                     traj_path.display()
                 )
             })?;
-            sample_step(key, centre, acc, writer, stats)
+            sample_step(key, centre, acc, out, stats)
         };
         for batch in reader {
             let batch = batch?;
@@ -108,7 +112,7 @@ impl Stage for StqStage {
                         if (id, step) < (c.0.as_str(), c.1) {
                             bail!("{}: row {row}: rows are not sorted by (episode_id, step)", pc_path.display());
                         }
-                        finish_step(&c, &mut acc, &mut writer, &mut stats)?;
+                        finish_step(&c, &mut acc, (&mut writer, &mut intervals), &mut stats)?;
                         progress.inc(1);
                         if c.0 != id {
                             acc = Accumulated::new(params);
@@ -127,9 +131,10 @@ impl Stage for StqStage {
             }
         }
         if let Some(c) = current.take() {
-            finish_step(&c, &mut acc, &mut writer, &mut stats)?;
+            finish_step(&c, &mut acc, (&mut writer, &mut intervals), &mut stats)?;
             progress.inc(1);
         }
+        intervals.finish(&mut writer)?;
         progress.finish();
         let info = writer.finish()?;
         Ok(ShardOutput { info, stats, device: None })
@@ -140,7 +145,7 @@ fn sample_step(
     key: &(String, u32),
     centre: &[f64; 3],
     acc: &mut Accumulated,
-    writer: &mut PartWriter,
+    (writer, intervals): (&mut PartWriter, &mut IntervalWriter),
     stats: &mut BTreeMap<String, u64>,
 ) -> Result<()> {
     let res = acc.sampler.step(&acc.new, *centre);
@@ -151,12 +156,9 @@ fn sample_step(
     *stats.get_mut("dense").expect("key") += res.dense.iter().filter(|&&d| d).count() as u64;
     *stats.get_mut("peak").expect("key") += res.peak.iter().filter(|&&d| d).count() as u64;
     let idx = &res.keep;
-    let n = idx.len();
     let f = |c: usize| -> ArrayRef { Arc::new(Float32Array::from_iter_values(idx.iter().map(|&i| xyz[i][c]))) };
     let u = |c: usize| -> ArrayRef { Arc::new(UInt8Array::from_iter_values(idx.iter().map(|&i| acc.rgb[i][c]))) };
-    let columns: Vec<ArrayRef> = vec![
-        Arc::new(StringArray::from(vec![key.0.as_str(); n])),
-        Arc::new(UInt32Array::from(vec![key.1; n])),
+    let values: Vec<ArrayRef> = vec![
         Arc::new(UInt32Array::from_iter_values(idx.iter().map(|&i| acc.step[i]))),
         f(0),
         f(1),
@@ -168,10 +170,11 @@ fn sample_step(
         Arc::new(BooleanArray::from(res.dense)),
         Arc::new(BooleanArray::from(res.peak)),
     ];
-    writer.write(&RecordBatch::try_new(writer.schema(), columns)?)
+    let points: Vec<u32> = idx.iter().map(|&i| i as u32).collect();
+    intervals.step(writer, &key.0, key.1, &points, &values)
 }
 
-/// The primitives of one step of one episode, read from a `primitives` part.
+/// The rows (step intervals) of a `primitives` part.
 pub fn read_primitives(path: &Path) -> Result<Vec<RecordBatch>> {
     dataset::read_part(path, dataset::spec("primitives")?)
 }

@@ -90,25 +90,44 @@ pub fn load_cameras(path: &Path) -> Result<Vec<SplatCamera>> {
     Ok(out)
 }
 
-/// Reads Gaussians in the `gaussians` schema, optionally one episode and step only.
+/// Reads Gaussians in the `gaussians` schema, optionally one episode and/or the Gaussians
+/// of one step only (rows with first_step ≤ step ≤ last_step, each episode's ordered by
+/// point as the render stage reads them). Without a step, every row (every interval).
 pub fn load_gaussians(path: &Path, episode: Option<&str>, step: Option<u32>) -> Result<Gaussians> {
     let spec = dataset::spec("gaussians")?;
-    let mut all = Gaussians { channels: 3, ..Gaussians::default() };
+    let mut parts: Vec<RecordBatch> = Vec::new();
     for batch in dataset::open_part(path, spec, 1 << 16)? {
         let batch = batch?;
         let ids = column::<StringArray>(&batch, "episode_id", path)?;
-        let steps = column::<UInt32Array>(&batch, "step", path)?;
+        let first = column::<UInt32Array>(&batch, "first_step", path)?;
+        let last = column::<UInt32Array>(&batch, "last_step", path)?;
         let mask: Vec<bool> = (0..batch.num_rows())
-            .map(|i| episode.is_none_or(|e| ids.value(i) == e) && step.is_none_or(|s| steps.value(i) == s))
+            .map(|i| {
+                episode.is_none_or(|e| ids.value(i) == e)
+                    && step.is_none_or(|s| first.value(i) <= s && s <= last.value(i))
+            })
             .collect();
-        let filtered = arrow::compute::filter_record_batch(&batch, &arrow::array::BooleanArray::from(mask))?;
-        let g = crate::stages::gaussians::decode_gaussians(&filtered, path)?;
-        all.means.extend(g.means);
-        all.quats.extend(g.quats);
-        all.scales.extend(g.scales);
-        all.opacities.extend(g.opacities);
-        all.features.extend(g.features);
+        parts.push(arrow::compute::filter_record_batch(&batch, &arrow::array::BooleanArray::from(mask))?);
     }
+    let schema = parts.first().map_or_else(|| spec.arrow_schema(), |b| b.schema());
+    let mut rows = arrow::compute::concat_batches(&schema, &parts)?;
+    if step.is_some() && rows.num_rows() > 0 {
+        // Episodes are contiguous in the file; order each one's rows by point.
+        let ids = column::<StringArray>(&rows, "episode_id", path)?;
+        let point = column::<UInt32Array>(&rows, "point", path)?;
+        let mut ordinal = 0u32;
+        let mut keys: Vec<(u32, u32, u32)> = Vec::with_capacity(rows.num_rows());
+        for i in 0..rows.num_rows() {
+            if i > 0 && ids.value(i) != ids.value(i - 1) {
+                ordinal += 1;
+            }
+            keys.push((ordinal, point.value(i), i as u32));
+        }
+        keys.sort_unstable();
+        let order = UInt32Array::from_iter_values(keys.iter().map(|k| k.2));
+        rows = arrow::compute::take_record_batch(&rows, &order)?;
+    }
+    let all = crate::stages::gaussians::decode_gaussians(&rows, path)?;
     if all.is_empty() {
         bail!(
             "{}: no Gaussians{}",
