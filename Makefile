@@ -20,6 +20,7 @@ bench:
 	$(CARGO) bench --locked --bench splat
 	$(CARGO) bench --locked --bench clip
 	$(CARGO) bench --locked --bench stq
+	$(CARGO) bench --locked --bench storage
 
 clean:
 	rm -rf out

@@ -1,14 +1,14 @@
 //! Search-Then-Query time per step over one 15-step episode at the default camera (224²,
 //! 12 views): the incremental sampler against from-scratch `search_then_query` on
 //! B_t ∩ radius (the baseline), same run, same points. Run with `make bench`; results go
-//! to BENCHMARKS.md. `STQ_BENCH_REPEATS` sets the repeats (default 3; medians printed).
+//! to BENCHMARKS.md. `STQ_BENCH_REPEATS` sets the repeats (default 3; medians printed),
+//! `STQ_BENCH_SCRATCH_REPEATS` those of the from-scratch baseline (default the same).
 
 use std::time::Instant;
 
+mod common;
+
 use unitedvln::pipeline::PipelineConfig;
-use unitedvln::sim::episode::step_headings;
-use unitedvln::stages::episodes::{plan_scene, scene_house};
-use unitedvln::stages::project::simulated_step_points;
 use unitedvln::stq::{search_then_query, within_radius, IncrementalStq};
 
 const STEPS: usize = 15;
@@ -18,50 +18,18 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// `n` positions evenly spaced along the polyline through `pts`.
-fn along(pts: &[[f64; 3]], n: usize) -> Vec<[f64; 3]> {
-    let seg: Vec<f64> =
-        pts.windows(2).map(|w| ((w[1][0] - w[0][0]).powi(2) + (w[1][2] - w[0][2]).powi(2)).sqrt()).collect();
-    let total: f64 = seg.iter().sum();
-    (0..n)
-        .map(|i| {
-            let mut s = total * i as f64 / (n - 1) as f64;
-            for (k, &l) in seg.iter().enumerate() {
-                if s <= l || k == seg.len() - 1 {
-                    let f = if l > 0.0 { (s / l).min(1.0) } else { 0.0 };
-                    return [0, 1, 2].map(|a| pts[k][a] + f * (pts[k + 1][a] - pts[k][a]));
-                }
-                s -= l;
-            }
-            unreachable!("a polyline has a segment")
-        })
-        .collect()
-}
-
 fn main() {
     let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/pipelines/default.toml")).unwrap();
     let mut cfg = PipelineConfig::parse(&text, "pipelines/default.toml").unwrap();
-    cfg.simulator.max_steps = STEPS as i64;
-    let repeats: usize = std::env::var("STQ_BENCH_REPEATS").ok().and_then(|v| v.parse().ok()).unwrap_or(3);
+    let env = |name: &str| std::env::var(name).ok().and_then(|v| v.parse::<usize>().ok());
+    let repeats = env("STQ_BENCH_REPEATS").unwrap_or(3);
+    let scratch_repeats = env("STQ_BENCH_SCRATCH_REPEATS").unwrap_or(repeats);
     let rig = cfg.rig();
-    let house = scene_house(&cfg, 0);
-    // The longest planned episode of the house; a house too small for 15 waypoints 2 m
-    // apart gets its path walked in 15 evenly spaced steps instead.
-    let ep = plan_scene(&cfg, 0, &house)
-        .unwrap()
-        .into_iter()
-        .map(|p| p.episode)
-        .max_by(|a, b| a.geodesic_distance.total_cmp(&b.geodesic_distance))
-        .unwrap();
-    let planned = ep.waypoints.len();
-    let waypoints = if planned == STEPS { ep.waypoints.clone() } else { along(&ep.waypoints, STEPS) };
-    let headings = step_headings(ep.headings[0], &waypoints);
-    let steps: Vec<([f64; 3], Vec<[f32; 3]>)> =
-        waypoints.iter().zip(&headings).map(|(&p, &h)| simulated_step_points(&house.scene, &rig, p, h)).collect();
+    let (what, steps) = common::episode(&mut cfg, STEPS);
+    let steps: Vec<([f64; 3], Vec<[f32; 3]>)> = steps.into_iter().map(|s| (s.0, s.1)).collect();
     let total: usize = steps.iter().map(|s| s.1.len()).sum();
     println!(
-        "episode: {planned} planned waypoints, {STEPS} steps over {:.1} m; {}x{} x {} views; {total} points in B_15; {} threads; {repeats} repeats",
-        ep.geodesic_distance,
+        "{what}; {}x{} x {} views; {total} points in B_15; {} threads; {repeats} repeats ({scratch_repeats} from scratch)",
         rig.intrinsics.width,
         rig.intrinsics.height,
         rig.views,
@@ -95,7 +63,7 @@ fn main() {
         }
         let pts: Vec<[f32; 3]> = within.iter().map(|&i| b[i]).collect();
         let mut times = Vec::new();
-        for _ in 0..repeats {
+        for _ in 0..scratch_repeats {
             let start = Instant::now();
             let res = search_then_query(&pts, params);
             times.push(start.elapsed().as_secs_f64());

@@ -227,7 +227,10 @@ fn incremental_matches_from_scratch_on_a_simulated_episode() {
         .iter()
         .zip(&ep.headings)
         .take(5)
-        .map(|(&pos, &heading)| simulated_step_points(&house.scene, &rig, pos, heading))
+        .map(|(&pos, &heading)| {
+            let (c, xyz, _) = simulated_step_points(&house.scene, &rig, pos, heading);
+            (c, xyz)
+        })
         .collect();
     assert!(steps.len() >= 3, "the episode has several steps");
     let params = StqParams { radius: 4.0, occupancy_min_points: 2, ..cfg.stq.clone() };

@@ -13,7 +13,8 @@ use arrow::array::{ArrayRef, FixedSizeListArray, Float32Array, RecordBatch, UInt
 use crate::dataset::arrays::{fixed_size_list, spec_type};
 use crate::dataset::intervals::IntervalWriter;
 use crate::dataset::{self, column, PartWriter};
-use crate::gaussians::GaussianInitialiser;
+use crate::dataset::DatasetSpec;
+use crate::gaussians::{GaussianInitialiser, GaussianParams};
 use crate::pipeline::{PipelineConfig, ShardContext, ShardOutput, Stage, StageName};
 use crate::progress::Progress;
 use crate::render::splat::Gaussians;
@@ -62,23 +63,7 @@ impl Stage for GaussiansStage {
             let points: Vec<[f32; 3]> = (0..n).map(|i| [x.value(i), y.value(i), z.value(i)]).collect();
             let colours: Vec<[u8; 3]> = (0..n).map(|i| [r.value(i), g.value(i), b.value(i)]).collect();
             let p = init.initialise(&points, &colours);
-            let flat3 = |v: &dyn Fn(usize) -> [f32; 3]| -> Vec<f32> { (0..n).flat_map(v).collect() };
-            let values: Vec<ArrayRef> = vec![
-                fixed_size_list(spec_type(spec, "mean"), Arc::new(Float32Array::from(flat3(&|i| points[i]))))?,
-                fixed_size_list(
-                    spec_type(spec, "quat"),
-                    Arc::new(Float32Array::from(p.quats.iter().flatten().copied().collect::<Vec<_>>())),
-                )?,
-                fixed_size_list(
-                    spec_type(spec, "scale"),
-                    Arc::new(Float32Array::from(p.scales.iter().flatten().copied().collect::<Vec<_>>())),
-                )?,
-                Arc::new(Float32Array::from(p.opacities)),
-                fixed_size_list(
-                    spec_type(spec, "rgb"),
-                    Arc::new(Float32Array::from(flat3(&|i| colours[i].map(|c| c as f32 / 255.0)))),
-                )?,
-            ];
+            let values = gaussian_values(spec, &points, &colours, p)?;
             intervals.step(&mut writer, id, step, &ids, &values)?;
             steps += 1;
             progress.inc(1);
@@ -89,6 +74,33 @@ impl Stage for GaussiansStage {
         let info = writer.finish()?;
         Ok(ShardOutput { info, stats: [("steps".to_string(), steps)].into(), device: None })
     }
+}
+
+/// The value columns of `gaussians` (after the interval keys): one Gaussian per primitive.
+pub fn gaussian_values(
+    spec: &DatasetSpec,
+    points: &[[f32; 3]],
+    colours: &[[u8; 3]],
+    p: GaussianParams,
+) -> Result<Vec<ArrayRef>> {
+    let n = points.len();
+    let flat3 = |v: &dyn Fn(usize) -> [f32; 3]| -> Vec<f32> { (0..n).flat_map(v).collect() };
+    Ok(vec![
+        fixed_size_list(spec_type(spec, "mean"), Arc::new(Float32Array::from(flat3(&|i| points[i]))))?,
+        fixed_size_list(
+            spec_type(spec, "quat"),
+            Arc::new(Float32Array::from(p.quats.iter().flatten().copied().collect::<Vec<_>>())),
+        )?,
+        fixed_size_list(
+            spec_type(spec, "scale"),
+            Arc::new(Float32Array::from(p.scales.iter().flatten().copied().collect::<Vec<_>>())),
+        )?,
+        Arc::new(Float32Array::from(p.opacities)),
+        fixed_size_list(
+            spec_type(spec, "rgb"),
+            Arc::new(Float32Array::from(flat3(&|i| colours[i].map(|c| c as f32 / 255.0)))),
+        )?,
+    ])
 }
 
 /// Decodes `gaussians` rows into the renderer's layout (colour as 3 channels).

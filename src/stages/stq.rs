@@ -16,7 +16,7 @@ use crate::dataset::trajectories::read_step_context;
 use crate::dataset::{self, column, open_part, PartWriter};
 use crate::pipeline::{PipelineConfig, ShardContext, ShardOutput, Stage, StageName};
 use crate::progress::Progress;
-use crate::stq::{IncrementalStq, StqParams};
+use crate::stq::{IncrementalStq, StqParams, StqResult};
 
 pub struct StqStage;
 
@@ -155,23 +155,29 @@ fn sample_step(
     *stats.get_mut("searched").expect("key") += res.searched as u64;
     *stats.get_mut("dense").expect("key") += res.dense.iter().filter(|&&d| d).count() as u64;
     *stats.get_mut("peak").expect("key") += res.peak.iter().filter(|&&d| d).count() as u64;
+    let values = primitive_values(&res, xyz, &acc.rgb, &acc.step);
+    let points: Vec<u32> = res.keep.iter().map(|&i| i as u32).collect();
+    intervals.step(writer, &key.0, key.1, &points, &values)
+}
+
+/// The value columns of `primitives` (after the interval keys) for a step's sample, from
+/// B_t's positions, colours and source steps.
+pub fn primitive_values(res: &StqResult, xyz: &[[f32; 3]], rgb: &[[u8; 3]], source_step: &[u32]) -> Vec<ArrayRef> {
     let idx = &res.keep;
     let f = |c: usize| -> ArrayRef { Arc::new(Float32Array::from_iter_values(idx.iter().map(|&i| xyz[i][c]))) };
-    let u = |c: usize| -> ArrayRef { Arc::new(UInt8Array::from_iter_values(idx.iter().map(|&i| acc.rgb[i][c]))) };
-    let values: Vec<ArrayRef> = vec![
-        Arc::new(UInt32Array::from_iter_values(idx.iter().map(|&i| acc.step[i]))),
+    let u = |c: usize| -> ArrayRef { Arc::new(UInt8Array::from_iter_values(idx.iter().map(|&i| rgb[i][c]))) };
+    vec![
+        Arc::new(UInt32Array::from_iter_values(idx.iter().map(|&i| source_step[i]))),
         f(0),
         f(1),
         f(2),
         u(0),
         u(1),
         u(2),
-        Arc::new(Float32Array::from(res.density)),
-        Arc::new(BooleanArray::from(res.dense)),
-        Arc::new(BooleanArray::from(res.peak)),
-    ];
-    let points: Vec<u32> = idx.iter().map(|&i| i as u32).collect();
-    intervals.step(writer, &key.0, key.1, &points, &values)
+        Arc::new(Float32Array::from(res.density.clone())),
+        Arc::new(BooleanArray::from(res.dense.clone())),
+        Arc::new(BooleanArray::from(res.peak.clone())),
+    ]
 }
 
 /// The rows (step intervals) of a `primitives` part.
