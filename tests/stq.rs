@@ -166,6 +166,11 @@ fn incremental_matches_from_scratch_on_synthetic_episodes() {
             steps.push((centre, new));
         }
         let results = check_episode(&steps, &params);
+        // The same results on one thread as on the default pool.
+        let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+        let mut inc = IncrementalStq::new(&params);
+        let alone: Vec<StqResult> = one.install(|| steps.iter().map(|(c, new)| inc.step(new, *c)).collect());
+        assert_eq!(alone, results, "seed {seed}: results depend on the thread count");
         let count = |f: &dyn Fn(bool, bool) -> bool| -> usize {
             results.iter().map(|r| r.dense.iter().zip(&r.peak).filter(|&(&d, &p)| f(d, p)).count()).sum()
         };

@@ -138,7 +138,7 @@ impl IntervalWriter {
         }
         let Some(episode) = self.episode.take() else { return Ok(()) };
         let mut closed = std::mem::take(&mut self.closed);
-        closed.sort_unstable_by_key(|c| (c.first, c.point));
+        closed.sort_unstable_by_key(|c| (c.point, c.first));
         let opened = std::mem::take(&mut self.opened);
         let value_columns = writer.schema().fields().len() - KEYS.len();
         for chunk in closed.chunks(1 << 16) {
@@ -173,20 +173,17 @@ pub fn for_each_step(
     let mut episode: Vec<RecordBatch> = Vec::new();
     let mut current: Option<(String, usize)> = None;
     let mut row = 0usize;
-    let mut last_key: Option<(String, u32)> = None;
+    let mut last_id: Option<String> = None;
     for batch in reader {
         let batch = batch?;
         let ids = column::<StringArray>(&batch, "episode_id", path)?.clone();
-        let first = column::<UInt32Array>(&batch, "first_step", path)?.clone();
         let mut start = 0;
         for i in 0..batch.num_rows() {
-            let (id, s) = (ids.value(i), first.value(i));
-            if let Some((pid, ps)) = &last_key {
-                if (id, s) < (pid.as_str(), *ps) {
-                    bail!("{}: row {}: rows are not sorted by (episode_id, first_step)", path.display(), row + i);
-                }
+            let id = ids.value(i);
+            if last_id.as_deref().is_some_and(|pid| id < pid) {
+                bail!("{}: row {}: rows are not sorted by episode_id", path.display(), row + i);
             }
-            if last_key.as_ref().is_none_or(|(pid, _)| pid != id) {
+            if last_id.as_deref() != Some(id) {
                 if i > start {
                     episode.push(batch.slice(start, i - start));
                 }
@@ -195,8 +192,8 @@ pub fn for_each_step(
                 }
                 current = Some((id.to_string(), row + i));
                 start = i;
+                last_id = Some(id.to_string());
             }
-            last_key = Some((id.to_string(), s));
         }
         if batch.num_rows() > start {
             episode.push(batch.slice(start, batch.num_rows() - start));
@@ -209,7 +206,7 @@ pub fn for_each_step(
     Ok(())
 }
 
-/// Sweeps one episode's rows (sorted by first_step) step by step.
+/// Sweeps one episode's rows step by step, in first_step order.
 fn replay_episode(
     path: &Path,
     id: &str,
@@ -237,13 +234,15 @@ fn replay_episode(
         }
     }
     let end = (0..n).map(|r| last.value(r)).max().unwrap_or(0);
+    let mut order: Vec<u32> = (0..n as u32).collect();
+    order.sort_by_key(|&r| first.value(r as usize));
     let mut active: Vec<u32> = Vec::new();
     let mut next = 0usize;
-    let mut t = first.value(0);
+    let mut t = first.value(order[0] as usize);
     loop {
         active.retain(|&r| last.value(r as usize) >= t);
-        while next < n && first.value(next) == t {
-            active.push(next as u32);
+        while next < n && first.value(order[next] as usize) == t {
+            active.push(order[next]);
             next += 1;
         }
         if !active.is_empty() {
@@ -264,7 +263,7 @@ fn replay_episode(
             break;
         }
         // The next step with rows: the next first_step, or t + 1 while rows are active.
-        t = if active.is_empty() { first.value(next) } else { t + 1 };
+        t = if active.is_empty() { first.value(order[next] as usize) } else { t + 1 };
     }
     Ok(())
 }
