@@ -12,8 +12,7 @@ use arrow::array::{ArrayRef, FixedSizeListArray, Float32Array, RecordBatch, UInt
 
 use crate::dataset::arrays::{fixed_size_list, spec_type};
 use crate::dataset::intervals::IntervalWriter;
-use crate::dataset::{self, column, PartWriter};
-use crate::dataset::DatasetSpec;
+use crate::dataset::{self, column, DatasetSpec, PartWriter};
 use crate::gaussians::{GaussianInitialiser, GaussianParams};
 use crate::pipeline::{PipelineConfig, ShardContext, ShardOutput, Stage, StageName};
 use crate::progress::Progress;
