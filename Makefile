@@ -19,6 +19,8 @@ bench:
 	$(CARGO) bench --locked --bench simulator
 	$(CARGO) bench --locked --bench splat
 	$(CARGO) bench --locked --bench clip
+	$(CARGO) bench --locked --bench stq
+	$(CARGO) bench --locked --bench storage
 
 clean:
 	rm -rf out
