@@ -3,15 +3,14 @@
 //! step, and a grid takes those changes in place (kiddo's mutable tree panics when many
 //! points share one coordinate, which projected planes do).
 
-use std::collections::HashMap;
-
+use super::cellhash::CellMap;
 use super::d2;
 
 pub type Cell = [i32; 3];
 
 pub struct PointGrid {
     cell: f64,
-    cells: HashMap<Cell, Vec<u32>>,
+    cells: CellMap<Cell, Vec<u32>>,
     len: usize,
 }
 
@@ -20,7 +19,7 @@ impl PointGrid {
     /// a few times the typical K-th neighbour distance is a good choice.
     pub fn new(cell: f64) -> Self {
         assert!(cell > 0.0 && cell.is_finite(), "grid cell edge must be positive");
-        PointGrid { cell, cells: HashMap::new(), len: 0 }
+        PointGrid { cell, cells: CellMap::default(), len: 0 }
     }
 
     pub fn cell_edge(&self) -> f64 {
@@ -75,7 +74,7 @@ impl PointGrid {
 
     /// Removes `indices` (each present once); `points` gives their positions.
     pub fn remove(&mut self, indices: &[u32], points: &[[f32; 3]]) {
-        let mut by_cell: HashMap<Cell, Vec<u32>> = HashMap::new();
+        let mut by_cell: CellMap<Cell, Vec<u32>> = CellMap::default();
         for &i in indices {
             by_cell.entry(self.cell_of(&points[i as usize])).or_default().push(i);
         }

@@ -19,10 +19,9 @@
 //!
 //! [`search_then_query`]: super::search_then_query
 
-use std::collections::{HashMap, HashSet};
-
 use rayon::prelude::*;
 
+use super::cellhash::{CellMap, CellSet};
 use super::grid::PointGrid;
 use super::{density_of, near_occupied, quantile, voxel_key, within_radius, StqParams, StqResult};
 
@@ -34,7 +33,7 @@ pub struct IncrementalStq {
     xyz: Vec<[f32; 3]>,
     in_window: Vec<bool>,
     /// Window points per occupancy voxel.
-    occupancy: HashMap<Voxel, Vec<u32>>,
+    occupancy: CellMap<Voxel, Vec<u32>>,
     occupied_voxels: usize,
     /// Passed Eq. 4 at the last step (implies in the window).
     searched: Vec<bool>,
@@ -56,7 +55,7 @@ impl IncrementalStq {
             params: params.clone(),
             xyz: Vec::new(),
             in_window: Vec::new(),
-            occupancy: HashMap::new(),
+            occupancy: CellMap::default(),
             occupied_voxels: 0,
             searched: Vec::new(),
             survivors: PointGrid::new(cell),
@@ -112,8 +111,8 @@ impl IncrementalStq {
     fn update_occupancy(&mut self, entering: &[u32], leaving: &[u32]) -> Vec<Voxel> {
         let s = self.params.voxel;
         let min = self.params.occupancy_min_points as usize;
-        let mut before: HashMap<Voxel, usize> = HashMap::new();
-        let mut gone: HashMap<Voxel, Vec<u32>> = HashMap::new();
+        let mut before: CellMap<Voxel, usize> = CellMap::default();
+        let mut gone: CellMap<Voxel, Vec<u32>> = CellMap::default();
         for &i in leaving {
             gone.entry(voxel_key(&self.xyz[i as usize], s)).or_default().push(i);
         }
@@ -153,7 +152,7 @@ impl IncrementalStq {
     fn update_search(&mut self, entering: &[u32], leaving: &[u32], flipped: &[Voxel]) -> (Vec<u32>, Vec<u32>) {
         let params = &self.params;
         let reach = (params.epsilon / params.voxel + 0.5).floor() as i32 + 1;
-        let mut dirty: HashSet<Voxel> = HashSet::new();
+        let mut dirty: CellSet<Voxel> = CellSet::default();
         for v in flipped {
             for i in -reach..=reach {
                 for j in -reach..=reach {
@@ -290,11 +289,11 @@ impl IncrementalStq {
         Some(nb)
     }
 
-    /// Rebuilds the survivor grid when its cell edge is off by more than 2× from 1.5× the
-    /// typical K-th neighbour distance (the median over a fixed sample of survivors): then
-    /// most queries end after the 27 cells around the point. B_t densifies as steps
-    /// re-observe surfaces, so the best edge shrinks over an episode. Only speed depends on
-    /// the edge (a tighter band measured slower on the default episode: more cells).
+    /// Rebuilds the survivor grid when its cell edge is off by more than 2× from 2.5× the
+    /// typical K-th neighbour distance (the median over a fixed sample of survivors). B_t
+    /// densifies as steps re-observe surfaces, so the best edge changes over an episode.
+    /// Only speed depends on the edge; on the default 15-step episode 2.5× measured faster
+    /// than 1×, 1.5× and 4× (fewer cells to look up against more points to compare).
     fn tune_grid(&mut self, ids: &[u32], k: usize) {
         if k == 0 || ids.is_empty() {
             return;
@@ -306,7 +305,7 @@ impl IncrementalStq {
             .map(|&i| self.survivors.nearest(&self.xyz, i, k).last().map_or(0.0, |e| (e.0 as f64).sqrt()))
             .collect();
         kth.sort_by(|a, b| a.total_cmp(b));
-        let target = (1.5 * kth[kth.len() / 2]).max(1e-4);
+        let target = (2.5 * kth[kth.len() / 2]).max(1e-4);
         let edge = self.survivors.cell_edge();
         if edge > 2.0 * target || edge < 0.5 * target {
             let mut grid = PointGrid::new(target);

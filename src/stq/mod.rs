@@ -14,14 +14,16 @@
 //! [`search_then_query`] samples one B_t from scratch; [`IncrementalStq`] follows an
 //! episode step by step with the same output at every step.
 
-use std::collections::{HashMap, HashSet};
 use std::num::NonZeroUsize;
 
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
 
+mod cellhash;
 mod grid;
 mod incremental;
+
+use cellhash::{CellMap, CellSet};
 
 pub use grid::PointGrid;
 pub use incremental::IncrementalStq;
@@ -117,8 +119,8 @@ pub fn near_occupied(p: &[f32; 3], params: &StqParams, occupied: impl Fn(&(i32, 
 }
 
 /// How many points each voxel holds.
-fn voxel_counts(points: &[[f32; 3]], params: &StqParams) -> HashMap<(i32, i32, i32), u32> {
-    let mut counts: HashMap<(i32, i32, i32), u32> = HashMap::new();
+fn voxel_counts(points: &[[f32; 3]], params: &StqParams) -> CellMap<(i32, i32, i32), u32> {
+    let mut counts: CellMap<(i32, i32, i32), u32> = CellMap::default();
     for p in points {
         *counts.entry(voxel_key(p, params.voxel)).or_default() += 1;
     }
@@ -220,7 +222,7 @@ pub fn quantile(values: &[f32], q: f64) -> f32 {
 
 /// Search-Then-Query over `points` (already restricted to the radius by the caller).
 pub fn search_then_query(points: &[[f32; 3]], params: &StqParams) -> StqResult {
-    let occupied: HashSet<(i32, i32, i32)> = voxel_counts(points, params)
+    let occupied: CellSet<(i32, i32, i32)> = voxel_counts(points, params)
         .into_iter()
         .filter(|&(_, c)| c >= params.occupancy_min_points)
         .map(|(k, _)| k)
