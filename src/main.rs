@@ -54,10 +54,10 @@ struct SplatArgs {
     /// Directory for view-NNN.png and splat.parquet.
     #[arg(long)]
     out: PathBuf,
-    /// Only this episode's Gaussians (needed for recorded and candidate cameras).
+    /// The episode (may be left out when the part holds only one).
     #[arg(long)]
     episode: Option<String>,
-    /// Only this step's Gaussians, P′_t (needed for recorded and candidate cameras).
+    /// The step t whose Gaussians (P′_t) are splatted.
     #[arg(long)]
     step: Option<u32>,
     /// The trajectories dataset (or part) with the step's cameras and candidates (default: beside the gaussians dataset).
@@ -277,6 +277,17 @@ fn splat(a: &SplatArgs) -> Result<()> {
             ((0..cams.len()).map(|i| format!("camera {i} of {}", a.cameras)).collect(), cams)
         }
     };
+    // A gaussians part holds every step of its episodes (as step intervals): splatting all
+    // its rows would draw each Gaussian once per change of its parameters.
+    if a.episode.is_none() {
+        let ids = unitedvln::render::splat::viewpoints::episode_ids(std::slice::from_ref(&part), "gaussians", 6)?;
+        if ids.len() > 1 {
+            bail!("{} holds several episodes: name one with --episode (some: {})", part.display(), ids.join(", "));
+        }
+    }
+    if a.step.is_none() {
+        bail!("name the step with --step T: {} holds the Gaussians of every step (P′_t)", part.display());
+    }
     let g = files::load_gaussians(&part, a.episode.as_deref(), a.step)?;
     let settings = SplatSettings { alpha_max: a.alpha_max, background, ..SplatSettings::default() };
     let splatter = Splatter::select(a.device, &GpuOptions::default())?;

@@ -57,6 +57,10 @@ fn splat_renders_a_recorded_step_from_a_dataset_directory() {
     let err = String::from_utf8_lossy(&r.stderr).to_string();
     assert!(err.contains("--episode") && err.contains("simhouse-1-000-ep00"), "{err}");
     let episode = "simhouse-1-000-ep001";
+    // Without a step, the part's every step would be drawn on top of each other: refused.
+    let r = common::unitedvln(&["splat", "--gaussians", gs, "--episode", episode, "--out", views.to_str().unwrap()]);
+    assert!(!r.status.success());
+    assert!(String::from_utf8_lossy(&r.stderr).contains("--step"), "{}", String::from_utf8_lossy(&r.stderr));
     let ok = common::unitedvln(&[
         "splat", "--gaussians", gs, "--episode", episode, "--step", "1", "--cameras", "recorded", "--device", "cpu", "--out",
         views.to_str().unwrap(),
