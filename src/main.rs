@@ -124,10 +124,10 @@ enum Command {
         /// How many of the worst views to list.
         #[arg(long, default_value_t = 10)]
         worst: usize,
-        /// Write PNGs of the best and worst views (ground truth | render) and an index.html here.
+        /// Write PNGs of the best, median and worst views (ground truth | render) and an index.html here.
         #[arg(long)]
         gallery: Option<PathBuf>,
-        /// Views of each kind (best, worst) in the gallery.
+        /// Views of each kind (best, median, worst) in the gallery.
         #[arg(long, default_value_t = 8)]
         gallery_views: usize,
         /// Report over the parts there are even when the quality dataset is incomplete.
