@@ -101,7 +101,11 @@ pub fn dataset_of(f: &Path) -> Result<String> {
 }
 
 /// The table line of one part and its schema (name, type per column).
-fn part_line(p: &Path, spec: Option<&dataset::DatasetSpec>, manifest: Option<&Manifest>) -> Result<(String, String, u64, u64)> {
+fn part_line(
+    p: &Path,
+    spec: Option<&dataset::DatasetSpec>,
+    manifest: Option<&Manifest>,
+) -> Result<(String, String, u64, u64)> {
     let f = File::open(p).with_context(|| format!("opening {}", p.display()))?;
     let b = ParquetRecordBatchReaderBuilder::try_new(f)
         .with_context(|| format!("{}: not a readable Parquet file", p.display()))?;

@@ -368,7 +368,9 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     init_logging();
     if let Err(e) = unitedvln::dataset::temporary::exit_on_signals() {
-        tracing::warn!("cannot watch for SIGTERM/SIGINT ({e}); a killed run may leave temporaries, which the next run removes");
+        tracing::warn!(
+            "cannot watch for SIGTERM/SIGINT ({e}); a killed run may leave temporaries, which the next run removes"
+        );
     }
     let result = match &cli.command {
         Command::Run(a) => run(a, None),
@@ -406,13 +408,15 @@ fn main() -> ExitCode {
             })
         }
         Command::Inspect { path } => unitedvln::inspect::inspect(path).map(|r| print!("{r}")),
-        Command::Verify { root, datasets } => unitedvln::pipeline::integrity::verify(root, datasets).and_then(|(text, ok)| {
-            print!("{text}");
-            if !ok {
-                bail!("verify: {} does not match its manifests (see above)", root.display());
-            }
-            Ok(())
-        }),
+        Command::Verify { root, datasets } => {
+            unitedvln::pipeline::integrity::verify(root, datasets).and_then(|(text, ok)| {
+                print!("{text}");
+                if !ok {
+                    bail!("verify: {} does not match its manifests (see above)", root.display());
+                }
+                Ok(())
+            })
+        }
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

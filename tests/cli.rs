@@ -5,8 +5,24 @@
 mod common;
 
 const SUBCOMMANDS: &[&str] = &[
-    "run", "episodes", "simulate", "project", "stq", "gaussians", "render", "quality", "encode", "targets", "splat",
-    "embed", "report", "verify", "inspect", "schema list", "schema show", "schema validate",
+    "run",
+    "episodes",
+    "simulate",
+    "project",
+    "stq",
+    "gaussians",
+    "render",
+    "quality",
+    "encode",
+    "targets",
+    "splat",
+    "embed",
+    "report",
+    "verify",
+    "inspect",
+    "schema list",
+    "schema show",
+    "schema validate",
 ];
 
 #[test]
@@ -40,7 +56,8 @@ fn every_argument_has_help_text_and_no_debug_formatting() {
 #[test]
 fn splat_renders_a_recorded_step_from_a_dataset_directory() {
     let dir = tempfile::tempdir().unwrap();
-    let cfg = common::TINY.replace("shards = 1", "shards = 2").replace("episodes_per_scene = 1", "episodes_per_scene = 2");
+    let cfg =
+        common::TINY.replace("shards = 1", "shards = 2").replace("episodes_per_scene = 1", "episodes_per_scene = 2");
     let p = common::write_pipeline(dir.path(), "tiny.toml", &cfg);
     let out = dir.path().join("out");
     let o = out.to_str().unwrap();
@@ -62,7 +79,18 @@ fn splat_renders_a_recorded_step_from_a_dataset_directory() {
     assert!(!r.status.success());
     assert!(String::from_utf8_lossy(&r.stderr).contains("--step"), "{}", String::from_utf8_lossy(&r.stderr));
     let ok = common::unitedvln(&[
-        "splat", "--gaussians", gs, "--episode", episode, "--step", "1", "--cameras", "recorded", "--device", "cpu", "--out",
+        "splat",
+        "--gaussians",
+        gs,
+        "--episode",
+        episode,
+        "--step",
+        "1",
+        "--cameras",
+        "recorded",
+        "--device",
+        "cpu",
+        "--out",
         views.to_str().unwrap(),
     ]);
     common::ok(&ok);
@@ -74,7 +102,16 @@ fn splat_renders_a_recorded_step_from_a_dataset_directory() {
     let distinct: std::collections::BTreeSet<[u8; 3]> = rgb.chunks(3).map(|c| [c[0], c[1], c[2]]).collect();
     assert!(distinct.len() > 50, "a meaningful view, not one colour: {} colours", distinct.len());
     let ok = common::unitedvln(&[
-        "splat", "--gaussians", gs, "--episode", episode, "--step", "1", "--device", "cpu", "--out",
+        "splat",
+        "--gaussians",
+        gs,
+        "--episode",
+        episode,
+        "--step",
+        "1",
+        "--device",
+        "cpu",
+        "--out",
         dir.path().join("cands").to_str().unwrap(),
     ]);
     common::ok(&ok);

@@ -88,7 +88,8 @@ fn jpegs_decode_like_pillow() {
         let want = bytes(&format!("{name}_pil_rgb.bin"));
         assert_eq!(rgb.len(), want.len());
         let max = rgb.iter().zip(&want).map(|(a, b)| (*a as i32 - *b as i32).abs()).max().unwrap();
-        let mean = rgb.iter().zip(&want).map(|(a, b)| (*a as i32 - *b as i32).abs() as f64).sum::<f64>() / rgb.len() as f64;
+        let mean =
+            rgb.iter().zip(&want).map(|(a, b)| (*a as i32 - *b as i32).abs() as f64).sum::<f64>() / rgb.len() as f64;
         eprintln!("{name}: max |zune-jpeg - Pillow| = {max}, mean {mean:.3}");
         // libjpeg-turbo (Pillow) and zune-jpeg round the IDCT and the chroma upsampling
         // differently: measured at most 4 levels, mean 0.37, on 4:2:0; exact-ish on 4:4:4.
@@ -130,7 +131,15 @@ fn embed_reads_jpeg_and_rgba_and_the_config_json_beside_the_weights() {
     std::fs::copy(fixture("photo.jpg"), images.join("a.jpg")).unwrap();
     std::fs::copy(fixture("rgba.png"), images.join("b.png")).unwrap();
     let out = dir.path().join("e.parquet");
-    let args = ["embed", "--weights", weights.to_str().unwrap(), "--images", images.to_str().unwrap(), "--out", out.to_str().unwrap()];
+    let args = [
+        "embed",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--images",
+        images.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
     // Without the config the default ViT-B/16 does not fit the tiny weights, and the error says what to do.
     let r = common::unitedvln(&args);
     assert!(!r.status.success());

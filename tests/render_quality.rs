@@ -96,7 +96,8 @@ fn quality_table_matches_recomputed_metrics_and_report_runs() {
     let med = qb.column_by_name("gt_depth_median").unwrap().as_any().downcast_ref::<Float32Array>().unwrap();
     for i in (0..qb.num_rows()).step_by(5) {
         let d = gd.value(i);
-        let mut d: Vec<f32> = d.as_any().downcast_ref::<Float32Array>().unwrap().values().iter().copied().filter(|v| *v > 0.0).collect();
+        let mut d: Vec<f32> =
+            d.as_any().downcast_ref::<Float32Array>().unwrap().values().iter().copied().filter(|v| *v > 0.0).collect();
         d.sort_by(|a, b| a.total_cmp(b));
         assert_eq!(med.value(i), d[(d.len() - 1) / 2], "row {i}");
     }

@@ -130,7 +130,10 @@ fn same_size_corruption_is_found_and_never_consumed() {
     damage(&part);
 
     let report = fails(&["verify", o]);
-    assert!(report.contains("point_cloud: 1 problem") && report.contains("part-00000-of-00001.parquet: sha256"), "{report}");
+    assert!(
+        report.contains("point_cloud: 1 problem") && report.contains("part-00000-of-00001.parquet: sha256"),
+        "{report}"
+    );
     assert!(report.contains("trajectories: ok"), "{report}");
     let one = fails(&["verify", o, "point_cloud"]);
     assert!(one.contains("point_cloud: 1 problem") && !one.contains("trajectories"), "{one}");
@@ -305,7 +308,10 @@ fn configuration_errors_stop_the_run_before_anything_is_written() {
     // --device gpu with no adapter fails before the six CPU stages before render.
     let p = common::write_pipeline(dir.path(), "tiny.toml", common::TINY);
     let no_driver = [("VK_ICD_FILENAMES", "/nonexistent"), ("VK_DRIVER_FILES", "/nonexistent")];
-    let r = common::unitedvln_env(&["run", p.to_str().unwrap(), "--out", out.to_str().unwrap(), "--device", "gpu"], &no_driver);
+    let r = common::unitedvln_env(
+        &["run", p.to_str().unwrap(), "--out", out.to_str().unwrap(), "--device", "gpu"],
+        &no_driver,
+    );
     assert!(!r.status.success());
     let err = String::from_utf8_lossy(&r.stderr);
     assert!(err.contains("no GPU adapter") && err.contains("stage render"), "{err}");
@@ -330,7 +336,11 @@ fn verify_checks_a_dataset_directory_and_names_each_missing_part() {
     assert!(text.contains("renders: ok (2 parts"), "{text}");
     std::fs::remove_file(out.join("renders/part-00001-of-00002.parquet")).unwrap();
     let text = fails(&["verify", o]);
-    assert!(text.contains("renders: 1 problem") && text.contains("part-00001-of-00002.parquet: listed in the manifest but the file is missing"), "{text}");
+    assert!(
+        text.contains("renders: 1 problem")
+            && text.contains("part-00001-of-00002.parquet: listed in the manifest but the file is missing"),
+        "{text}"
+    );
     assert!(text.contains("1 of 9 datasets damaged or incomplete"), "{text}");
 }
 

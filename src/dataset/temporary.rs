@@ -182,7 +182,10 @@ mod tests {
     #[test]
     fn owner_reads_host_and_pid_back() {
         let t = "part-00000-of-00001.parquet";
-        assert_eq!(owner(t, ".part-00000-of-00001.parquet.node-7.cluster.4242.tmp"), Some((Some("node-7.cluster".into()), 4242)));
+        assert_eq!(
+            owner(t, ".part-00000-of-00001.parquet.node-7.cluster.4242.tmp"),
+            Some((Some("node-7.cluster".into()), 4242))
+        );
         assert_eq!(owner(t, ".part-00000-of-00001.parquet.99.tmp"), Some((None, 99)));
         assert_eq!(owner(t, ".part-00001-of-00001.parquet.h.99.tmp"), None);
         assert_eq!(owner(t, "part-00000-of-00001.parquet"), None);

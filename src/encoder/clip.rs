@@ -235,16 +235,14 @@ impl ClipConfig {
     /// `vision_config` and a top-level `projection_dim`, or CLIPVisionModelWithProjection).
     /// Keys the file leaves out take transformers' CLIPVisionConfig defaults, as there.
     pub fn from_hf_json(text: &str, origin: &str) -> Result<ClipConfig> {
-        let v: serde_json::Value =
-            serde_json::from_str(text).map_err(|e| anyhow!("{origin}: not valid JSON: {e}"))?;
+        let v: serde_json::Value = serde_json::from_str(text).map_err(|e| anyhow!("{origin}: not valid JSON: {e}"))?;
         let vision = v.get("vision_config").unwrap_or(&v);
         let get = |key: &str, default: usize| -> Result<usize> {
             match vision.get(key).or_else(|| v.get(key)) {
                 None => Ok(default),
-                Some(x) => x
-                    .as_u64()
-                    .map(|n| n as usize)
-                    .ok_or_else(|| anyhow!("{origin}: {key} is not a whole number")),
+                Some(x) => {
+                    x.as_u64().map(|n| n as usize).ok_or_else(|| anyhow!("{origin}: {key} is not a whole number"))
+                }
             }
         };
         if let Some(act) = vision.get("hidden_act").and_then(|a| a.as_str()) {
@@ -282,8 +280,7 @@ impl ClipConfig {
         if let Weights::File(w) = weights {
             let beside = w.with_file_name("config.json");
             if beside.is_file() {
-                let text =
-                    std::fs::read_to_string(&beside).with_context(|| format!("reading {}", beside.display()))?;
+                let text = std::fs::read_to_string(&beside).with_context(|| format!("reading {}", beside.display()))?;
                 return Ok((Self::from_hf_json(&text, &beside.display().to_string())?, beside.display().to_string()));
             }
         }

@@ -76,8 +76,11 @@ pub fn read_jpeg(path: &Path) -> Result<(Vec<u8>, usize, usize)> {
 /// PNG or JPEG, told apart by their first bytes (not the file name).
 pub fn read_image(path: &Path) -> Result<(Vec<u8>, usize, usize)> {
     let mut head = [0u8; 8];
-    let n = std::io::Read::read(&mut std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?, &mut head)
-        .with_context(|| format!("reading {}", path.display()))?;
+    let n = std::io::Read::read(
+        &mut std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?,
+        &mut head,
+    )
+    .with_context(|| format!("reading {}", path.display()))?;
     match &head[..n] {
         [0x89, b'P', b'N', b'G', ..] => read_png(path),
         [0xFF, 0xD8, 0xFF, ..] => read_jpeg(path),
@@ -127,8 +130,7 @@ pub fn embed_batch(
     let pooled: Vec<f32> = o.pooled.flatten_all()?.to_vec1()?;
     let spec = dataset::spec("embeddings")?;
     let (pe, hd) = (enc.config.projection, enc.config.hidden);
-    let mut writer =
-        PartWriter::create_sized(out, spec, &[("embedding", pe as i32), ("pooled", hd as i32)], 1 << 12)?;
+    let mut writer = PartWriter::create_sized(out, spec, &[("embedding", pe as i32), ("pooled", hd as i32)], 1 << 12)?;
     let grid: ArrayRef = match patch_grid {
         Some(kind) => {
             let g: Vec<f32> = enc.patch_grid(&o, kind)?.flatten_all()?.to_vec1()?;
@@ -140,10 +142,7 @@ pub fn embed_batch(
     let columns: Vec<ArrayRef> = vec![
         Arc::new(UInt32Array::from_iter_values(0..n as u32)),
         Arc::new(StringArray::from_iter_values(names.iter())),
-        fixed_size_list(
-            writer.schema().field_with_name("embedding")?.data_type(),
-            Arc::new(Float32Array::from(emb)),
-        )?,
+        fixed_size_list(writer.schema().field_with_name("embedding")?.data_type(), Arc::new(Float32Array::from(emb)))?,
         fixed_size_list(writer.schema().field_with_name("pooled")?.data_type(), Arc::new(Float32Array::from(pooled)))?,
         grid,
     ];
@@ -177,7 +176,11 @@ pub fn load_npy(enc: &ClipVision, path: &Path) -> Result<(Vec<String>, Tensor)> 
         [b, 3, h, w] if *h == s && *w == s => Ok(((0..*b).map(|i| format!("npy[{i}]")).collect(), t)),
         dims => {
             let shape: Vec<String> = dims.iter().map(|d| d.to_string()).collect();
-            bail!("{}: shape ({}), the encoder wants (B, 3, {s}, {s}) already normalised", path.display(), shape.join(", "))
+            bail!(
+                "{}: shape ({}), the encoder wants (B, 3, {s}, {s}) already normalised",
+                path.display(),
+                shape.join(", ")
+            )
         }
     }
 }

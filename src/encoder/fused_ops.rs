@@ -145,7 +145,11 @@ impl candle_core::CustomOp1 for LayerNormRows<'_> {
         let x = f32_slice(s, l, self.name())?;
         let n = self.gamma.len();
         if n == 0 || self.beta.len() != n || l.dims().last() != Some(&n) {
-            candle_core::bail!("{}: rows of {} values do not match a norm of {n}", self.name(), l.dims().last().copied().unwrap_or(0));
+            candle_core::bail!(
+                "{}: rows of {} values do not match a norm of {n}",
+                self.name(),
+                l.dims().last().copied().unwrap_or(0)
+            );
         }
         let mut out = vec![0f32; x.len()];
         let (gamma, beta, eps) = (self.gamma, self.beta, self.eps);

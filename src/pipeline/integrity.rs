@@ -104,11 +104,7 @@ impl Completeness {
         let mut s = if self.is_complete() {
             format!("complete ({total} of {total} parts)")
         } else {
-            format!(
-                "INCOMPLETE: {} of {total} parts missing ({})",
-                self.missing.len(),
-                abbreviate(&self.missing, 6)
-            )
+            format!("INCOMPLETE: {} of {total} parts missing ({})", self.missing.len(), abbreviate(&self.missing, 6))
         };
         if !self.unlisted.is_empty() {
             let _ = write!(
@@ -172,11 +168,12 @@ pub fn verify_dataset(dir: &Path) -> Result<DatasetCheck> {
     // Entries of another shard count (a manifest from before the count was changed).
     for (name, e) in &m.parts {
         if e.shards != m.shards {
-            check.problems.push((name.clone(), format!("recorded for {} shards, the dataset has {}", e.shards, m.shards)));
+            check
+                .problems
+                .push((name.clone(), format!("recorded for {} shards, the dataset has {}", e.shards, m.shards)));
         }
     }
-    let present: Vec<(&String, &PartEntry)> =
-        c.present.iter().filter_map(|n| m.parts.get(n).map(|e| (n, e))).collect();
+    let present: Vec<(&String, &PartEntry)> = c.present.iter().filter_map(|n| m.parts.get(n).map(|e| (n, e))).collect();
     let results: Vec<(String, u64, Option<String>)> = present
         .par_iter()
         .map(|(name, e)| (name.to_string(), e.info.bytes, check_part(&dir.join(name), e, true)))
@@ -254,7 +251,12 @@ pub fn verify(path: &Path, only: &[String]) -> Result<(String, bool)> {
         }
     }
     if bad == 0 {
-        writeln!(out, "verified {total} dataset{}, {:.1} MiB: all parts match their manifests", plural(total), mib(bytes))?;
+        writeln!(
+            out,
+            "verified {total} dataset{}, {:.1} MiB: all parts match their manifests",
+            plural(total),
+            mib(bytes)
+        )?;
     } else {
         writeln!(out, "{bad} of {total} dataset{} damaged or incomplete", plural(total))?;
     }

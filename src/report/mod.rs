@@ -232,7 +232,8 @@ pub fn gallery(root: &Path, dir: &Path, n: usize, allow_incomplete: bool) -> Res
         }
     }
     // Best, median (both by descending PSNR), then worst (ascending).
-    rows_html.sort_by(|a, b| a.0.cmp(&b.0).then(if a.0 == "worst" { a.1.total_cmp(&b.1) } else { b.1.total_cmp(&a.1) }));
+    rows_html
+        .sort_by(|a, b| a.0.cmp(&b.0).then(if a.0 == "worst" { a.1.total_cmp(&b.1) } else { b.1.total_cmp(&a.1) }));
     let mut html = String::from(
         "<!doctype html><meta charset=\"utf-8\"><title>unitedvln render gallery</title>\n<style>body{font-family:sans-serif}td{padding:4px}img{image-rendering:pixelated;width:448px}</style>\n<h1>Render gallery</h1><p>Left: simulator ground truth. Right: splatted render.</p>\n<table><tr><th></th><th>episode</th><th>step</th><th>target</th><th>view</th><th>PSNR</th><th>SSIM</th><th>ground truth | render</th></tr>\n",
     );

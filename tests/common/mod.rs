@@ -37,9 +37,8 @@ pub fn unitedvln_env(args: &[&str], env: &[(&str, &str)]) -> Output {
 pub fn skip_gpu_tests() -> bool {
     use unitedvln::render::splat::gpu::{GpuOptions, GpuSplatter};
     static PROBE: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
-    let probe = PROBE.get_or_init(|| {
-        GpuSplatter::open(&GpuOptions::default(), true).map(|_| ()).map_err(|e| format!("{e:#}"))
-    });
+    let probe =
+        PROBE.get_or_init(|| GpuSplatter::open(&GpuOptions::default(), true).map(|_| ()).map_err(|e| format!("{e:#}")));
     match probe {
         Ok(()) => false,
         Err(e) if std::env::var("UNITEDVLN_REQUIRE_GPU").is_ok_and(|v| v == "1") => {

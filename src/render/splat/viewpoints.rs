@@ -89,7 +89,8 @@ pub fn step_cameras(
         .into_iter()
         .find(|s| s.episode_id == episode && s.step == step)
         .ok_or_else(|| anyhow!("{}: no step {step} of episode {episode}", part.display()))?;
-    let (_, first_pose, intr) = ctx.views.first().copied().ok_or_else(|| anyhow!("{}: step without views", part.display()))?;
+    let (_, first_pose, intr) =
+        ctx.views.first().copied().ok_or_else(|| anyhow!("{}: step without views", part.display()))?;
     Ok(match which {
         StepViews::Recorded => ctx
             .views
@@ -123,7 +124,11 @@ pub fn step_cameras(
 
 /// The `trajectories` dataset beside a `gaussians` dataset or part of the same root.
 pub fn sibling_trajectories(gaussians: &Path) -> Result<PathBuf> {
-    let dir = if gaussians.is_dir() { gaussians.to_path_buf() } else { gaussians.parent().unwrap_or(Path::new(".")).to_path_buf() };
+    let dir = if gaussians.is_dir() {
+        gaussians.to_path_buf()
+    } else {
+        gaussians.parent().unwrap_or(Path::new(".")).to_path_buf()
+    };
     let root = dir.parent().unwrap_or(Path::new("."));
     let t = root.join("trajectories");
     if !t.is_dir() {
