@@ -8,7 +8,7 @@ use arrow::array::{Array, ArrayRef, FixedSizeListArray, Float32Array, ListArray,
 use arrow::buffer::OffsetBuffer;
 use arrow::datatypes::DataType;
 
-use super::schema::DatasetSpec;
+use super::schema::{type_name, DatasetSpec};
 
 fn column_type<'a>(spec: &'a DatasetSpec, name: &str) -> &'a DataType {
     &spec.column(name).unwrap_or_else(|| panic!("dataset {} has no column {name}", spec.dataset)).data_type
@@ -16,13 +16,15 @@ fn column_type<'a>(spec: &'a DatasetSpec, name: &str) -> &'a DataType {
 
 /// A FixedSizeList column from flat values (`values.len()` = rows · size).
 pub fn fixed_size_list(dt: &DataType, values: ArrayRef) -> Result<ArrayRef> {
-    let DataType::FixedSizeList(field, size) = dt else { bail!("internal: {dt:?} is not a fixed-size list") };
+    let DataType::FixedSizeList(field, size) = dt else {
+        bail!("internal: {} is not a fixed-size list", type_name(dt))
+    };
     Ok(Arc::new(FixedSizeListArray::try_new(field.clone(), *size, values, None)?))
 }
 
 /// A List column from flat values and per-row lengths.
 pub fn list(dt: &DataType, lengths: &[usize], values: ArrayRef) -> Result<ArrayRef> {
-    let DataType::List(field) = dt else { bail!("internal: {dt:?} is not a list") };
+    let DataType::List(field) = dt else { bail!("internal: {} is not a list", type_name(dt)) };
     let offsets = OffsetBuffer::<i32>::from_lengths(lengths.iter().copied());
     Ok(Arc::new(ListArray::try_new(field.clone(), offsets, values, None)?))
 }
@@ -37,7 +39,7 @@ pub fn item_type(dt: &DataType) -> &DataType {
 
 /// A Struct column from its children in the spec's field order.
 pub fn structs(dt: &DataType, children: Vec<ArrayRef>) -> Result<ArrayRef> {
-    let DataType::Struct(fields) = dt else { bail!("internal: {dt:?} is not a struct") };
+    let DataType::Struct(fields) = dt else { bail!("internal: {} is not a struct", type_name(dt)) };
     Ok(Arc::new(StructArray::try_new(fields.clone(), children, None)?))
 }
 

@@ -52,7 +52,7 @@ impl IntervalWriter {
         let schema = writer.schema();
         let names: Vec<&str> = schema.fields().iter().take(KEYS.len()).map(|f| f.name().as_str()).collect();
         if names != KEYS {
-            bail!("an interval dataset's schema starts with {KEYS:?}, not {names:?}");
+            bail!("an interval dataset's schema starts with {}, not {}", KEYS.join(", "), names.join(", "));
         }
         let fields = schema.fields().iter().skip(KEYS.len()).map(|f| SortField::new(f.data_type().clone())).collect();
         Ok(IntervalWriter {

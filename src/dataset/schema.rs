@@ -170,7 +170,7 @@ pub fn type_name(t: &DataType) -> String {
             "struct<{}>",
             fs.iter().map(|f| format!("{}: {}", f.name(), type_name(f.data_type()))).collect::<Vec<_>>().join(", ")
         ),
-        other => format!("{other:?}"),
+        other => other.to_string(),
     }
 }
 
