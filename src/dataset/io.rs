@@ -15,7 +15,7 @@ use parquet::file::properties::WriterProperties;
 use sha2::{Digest, Sha256};
 
 use super::schema::DatasetSpec;
-use super::temporary;
+use super::temporary::Temporary;
 
 /// What a finished part is.
 #[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -29,20 +29,12 @@ pub struct PartInfo {
 /// file. Stale temporaries of the same file (killed runs) are removed first; a terminating
 /// signal removes this one.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    temporary::remove_stale(path);
-    let tmp = temporary::path_for(path);
-    temporary::register(&tmp);
-    let written = (|| -> Result<()> {
-        let mut f = File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-        f.write_all(bytes).with_context(|| format!("writing {}", tmp.display()))?;
-        f.sync_all().with_context(|| format!("syncing {}", tmp.display()))?;
-        std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
-    })();
-    if written.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    temporary::unregister(&tmp);
-    written
+    let tmp = Temporary::new(path);
+    let mut f = File::create(tmp.path()).with_context(|| format!("creating {}", tmp.path().display()))?;
+    f.write_all(bytes).with_context(|| format!("writing {}", tmp.path().display()))?;
+    f.sync_all().with_context(|| format!("syncing {}", tmp.path().display()))?;
+    drop(f);
+    tmp.commit()
 }
 
 pub fn sha256_file(path: &Path) -> Result<String> {
@@ -62,11 +54,11 @@ pub fn sha256_file(path: &Path) -> Result<String> {
 /// Bytes of encoded data a row group may buffer before it is flushed.
 pub const MAX_ROW_GROUP_BYTES: usize = 32 << 20;
 
-/// A Parquet part being written.
+/// A Parquet part being written (to its [`Temporary`]: dropping an unfinished writer, on an
+/// error on the way, leaves nothing behind).
 pub struct PartWriter {
-    path: PathBuf,
-    tmp: PathBuf,
-    writer: Option<ArrowWriter<BufWriter<File>>>,
+    writer: ArrowWriter<BufWriter<File>>,
+    tmp: Temporary,
     schema: Arc<Schema>,
     rows: u64,
 }
@@ -82,16 +74,6 @@ impl PartWriter {
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         }
-        temporary::remove_stale(path);
-        let tmp = temporary::path_for(path);
-        temporary::register(&tmp);
-        let file = match File::create(&tmp) {
-            Ok(f) => f,
-            Err(e) => {
-                temporary::unregister(&tmp);
-                return Err(e).with_context(|| format!("creating {}", tmp.display()));
-            }
-        };
         let schema = spec.arrow_schema_sized(sizes);
         if schema
             .fields()
@@ -100,6 +82,8 @@ impl PartWriter {
         {
             bail!("internal: {} needs the size of its \"any\"-sized columns", spec.dataset);
         }
+        let tmp = Temporary::new(path);
+        let file = File::create(tmp.path()).with_context(|| format!("creating {}", tmp.path().display()))?;
         // A fixed created_by and no timestamps: the same rows give the same bytes.
         let props = WriterProperties::builder()
             .set_created_by(format!("unitedvln {}", env!("CARGO_PKG_VERSION")))
@@ -107,7 +91,7 @@ impl PartWriter {
             .set_max_row_group_row_count(Some(row_group_rows.max(1)))
             .build();
         let writer = ArrowWriter::try_new(BufWriter::new(file), schema.clone(), Some(props))?;
-        Ok(PartWriter { path: path.to_path_buf(), tmp, writer: Some(writer), schema, rows: 0 })
+        Ok(PartWriter { writer, tmp, schema, rows: 0 })
     }
 
     pub fn schema(&self) -> Arc<Schema> {
@@ -116,58 +100,41 @@ impl PartWriter {
 
     pub fn write(&mut self, batch: &RecordBatch) -> Result<()> {
         if batch.schema().fields() != self.schema.fields() {
-            bail!("internal: batch for {} does not have the dataset's schema", self.path.display());
+            bail!("internal: batch for {} does not have the dataset's schema", self.tmp.target().display());
         }
         self.rows += batch.num_rows() as u64;
-        let w = self.writer.as_mut().expect("writer open");
-        w.write(batch).with_context(|| format!("writing {}", self.tmp.display()))?;
+        let w = &mut self.writer;
+        w.write(batch).with_context(|| format!("writing {}", self.tmp.path().display()))?;
         // A row group is buffered in memory until it is flushed: cap it by bytes as well as
         // rows, so a writer's memory does not grow with the shard (wide rows such as CLIP
         // features would otherwise buffer hundreds of MB).
         if w.memory_size() >= MAX_ROW_GROUP_BYTES {
-            w.flush().with_context(|| format!("writing {}", self.tmp.display()))?;
+            w.flush().with_context(|| format!("writing {}", self.tmp.path().display()))?;
         }
         Ok(())
     }
 
     /// Ends the row group now (callers group rows by step so readers can stream them).
     pub fn flush(&mut self) -> Result<()> {
-        self.writer.as_mut().expect("writer open").flush()?;
+        self.writer.flush()?;
         Ok(())
     }
 
     /// Closes, syncs and renames into place.
-    pub fn finish(mut self) -> Result<PartInfo> {
-        let writer = self.writer.take().expect("writer open");
-        let (tmp, path) = (self.tmp.clone(), self.path.clone());
-        let done = (|| -> Result<PartInfo> {
-            let mut inner = writer.into_inner().with_context(|| format!("closing {}", tmp.display()))?;
-            inner.flush().with_context(|| format!("writing {}", tmp.display()))?;
-            let file = inner.into_inner().map_err(|e| anyhow!("flushing {}: {}", tmp.display(), e.error()))?;
-            file.sync_all().with_context(|| format!("syncing {}", tmp.display()))?;
-            drop(file);
-            let sha256 = sha256_file(&tmp)?;
-            let bytes = std::fs::metadata(&tmp)?.len();
-            std::fs::rename(&tmp, &path)
-                .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
-            Ok(PartInfo { rows: self.rows, bytes, sha256 })
-        })();
-        if done.is_err() {
-            let _ = std::fs::remove_file(&tmp);
-        }
-        temporary::unregister(&tmp);
-        done
-    }
-}
-
-impl Drop for PartWriter {
-    fn drop(&mut self) {
-        if self.writer.is_some() {
-            // Not finished (an error on the way): leave nothing behind.
-            self.writer.take();
-            let _ = std::fs::remove_file(&self.tmp);
-            temporary::unregister(&self.tmp);
-        }
+    pub fn finish(self) -> Result<PartInfo> {
+        let PartWriter { writer, tmp, rows, .. } = self;
+        let at = tmp.path().display().to_string();
+        let mut inner = writer.into_inner().with_context(|| format!("closing {at}"))?;
+        inner.flush().with_context(|| format!("writing {at}"))?;
+        let file = inner.into_inner().map_err(|e| anyhow!("flushing {at}: {}", e.error()))?;
+        file.sync_all().with_context(|| format!("syncing {at}"))?;
+        drop(file);
+        let sha256 = sha256_file(tmp.path())?;
+        let bytes = std::fs::metadata(tmp.path())?.len();
+        let target = tmp.target().to_path_buf();
+        tmp.commit()?;
+        crate::pipeline::integrity::hashed(&target, &sha256);
+        Ok(PartInfo { rows, bytes, sha256 })
     }
 }
 

@@ -136,14 +136,47 @@ pub fn list(dir: &Path) -> Vec<(PathBuf, Option<String>)> {
     out
 }
 
-/// Records a temporary this process is writing.
-pub fn register(tmp: &Path) {
-    IN_FLIGHT.lock().unwrap_or_else(|e| e.into_inner()).insert(tmp.to_path_buf());
+/// The temporary of one atomic write: made beside its target after removing the target's
+/// stale temporaries, registered so a terminating signal removes it, and on drop either
+/// renamed into place ([`Temporary::commit`]) or removed.
+pub struct Temporary {
+    target: PathBuf,
+    tmp: PathBuf,
 }
 
-/// The temporary was renamed into place or removed.
-pub fn unregister(tmp: &Path) {
-    IN_FLIGHT.lock().unwrap_or_else(|e| e.into_inner()).remove(tmp);
+impl Temporary {
+    pub fn new(target: &Path) -> Temporary {
+        remove_stale(target);
+        let tmp = path_for(target);
+        IN_FLIGHT.lock().unwrap_or_else(|e| e.into_inner()).insert(tmp.clone());
+        Temporary { target: target.to_path_buf(), tmp }
+    }
+
+    /// Where to write.
+    pub fn path(&self) -> &Path {
+        &self.tmp
+    }
+
+    /// The file it becomes.
+    pub fn target(&self) -> &Path {
+        &self.target
+    }
+
+    /// Renames the finished temporary onto its target.
+    pub fn commit(self) -> anyhow::Result<()> {
+        use anyhow::Context;
+        std::fs::rename(&self.tmp, &self.target)
+            .with_context(|| format!("renaming {} to {}", self.tmp.display(), self.target.display()))
+        // Drop then finds nothing to remove.
+    }
+}
+
+impl Drop for Temporary {
+    fn drop(&mut self) {
+        // After a commit the file is gone from here; otherwise the write failed.
+        let _ = std::fs::remove_file(&self.tmp);
+        IN_FLIGHT.lock().unwrap_or_else(|e| e.into_inner()).remove(&self.tmp);
+    }
 }
 
 /// Removes every temporary in flight (on a terminating signal); returns how many.

@@ -5,6 +5,7 @@
 //! incomplete `quality`), by every stage for the input parts it reads, and by `run --verify`
 //! before it skips a part.
 
+use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
@@ -20,6 +21,32 @@ fn well_formed(sha: &str) -> bool {
     sha.len() == 64 && sha.bytes().all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b))
 }
 
+/// Files this process hashed (wrote or verified), with the size and modification time they
+/// had then: a part that several stages of one run read, or that the run itself wrote, is
+/// hashed once, not once per reader.
+static HASHED: std::sync::Mutex<BTreeMap<PathBuf, (String, u64, Option<std::time::SystemTime>)>> =
+    std::sync::Mutex::new(BTreeMap::new());
+
+fn stamp(path: &Path) -> Option<(u64, Option<std::time::SystemTime>)> {
+    std::fs::metadata(path).ok().map(|m| (m.len(), m.modified().ok()))
+}
+
+/// Records that `path` has content hash `sha256` as it is now.
+pub fn hashed(path: &Path, sha256: &str) {
+    if let Some((len, mtime)) = stamp(path) {
+        HASHED.lock().unwrap_or_else(|e| e.into_inner()).insert(path.to_path_buf(), (sha256.to_string(), len, mtime));
+    }
+}
+
+/// Whether this process already hashed `path` to `sha256` and it has not changed since.
+fn known(path: &Path, sha256: &str) -> bool {
+    let map = HASHED.lock().unwrap_or_else(|e| e.into_inner());
+    match (map.get(path), stamp(path)) {
+        (Some((sha, len, mtime)), Some((l, m))) => sha == sha256 && *len == l && *mtime == m && mtime.is_some(),
+        _ => false,
+    }
+}
+
 /// Checks one part file against its manifest entry: present, same size, and (with `hash`)
 /// same sha256. Returns what is wrong, in words.
 pub fn check_part(path: &Path, entry: &PartEntry, hash: bool) -> Option<String> {
@@ -33,9 +60,9 @@ pub fn check_part(path: &Path, entry: &PartEntry, hash: bool) -> Option<String> 
     if size != entry.info.bytes {
         return Some(format!("{size} bytes, the manifest records {}", entry.info.bytes));
     }
-    if hash {
+    if hash && !known(path, &entry.info.sha256) {
         match sha256_file(path) {
-            Ok(sha) if sha == entry.info.sha256 => {}
+            Ok(sha) if sha == entry.info.sha256 => hashed(path, &sha),
             Ok(sha) => {
                 return Some(format!(
                     "sha256 {sha} differs from the manifest's {} (the file changed after it was written)",

@@ -113,6 +113,14 @@ fn shard_count(cfg: &PipelineConfig, opts: &RunOptions) -> u32 {
     opts.shard.map_or(cfg.shards(), |(_, n)| n)
 }
 
+/// The shards a run works on: `--shard`'s one, else all.
+fn selected_shards(opts: &RunOptions, shards: u32) -> Vec<u32> {
+    match opts.shard {
+        Some((i, _)) => vec![i],
+        None => (0..shards).collect(),
+    }
+}
+
 /// A root holds one shard count per dataset: a run with another count would have to delete
 /// finished parts, so it is refused unless the user asked to rebuild (`--force`).
 fn check_shard_count(stage: &dyn Stage, root: &Path, shards: u32, opts: &RunOptions) -> Result<()> {
@@ -161,10 +169,7 @@ fn input_manifest(stage: &dyn Stage, root: &Path, name: &str) -> Result<Manifest
 /// no stage of this run produces.
 pub fn preflight(stages: &[&dyn Stage], cfg: &PipelineConfig, root: &Path, opts: &RunOptions) -> Result<()> {
     let shards = shard_count(cfg, opts);
-    let selected: Vec<u32> = match opts.shard {
-        Some((i, _)) => vec![i],
-        None => (0..shards).collect(),
-    };
+    let selected = selected_shards(opts, shards);
     let mut produced: Vec<&str> = Vec::new();
     for stage in stages {
         stage.preflight(cfg).with_context(|| format!("stage {}", stage.name().as_str()))?;
@@ -197,6 +202,7 @@ pub fn run_stage(stage: &dyn Stage, cfg: &PipelineConfig, root: &Path, opts: &Ru
     run_stage_unchecked(stage, cfg, root, opts)
 }
 
+/// One stage, its preflight already done by the caller.
 fn run_stage_unchecked(
     stage: &dyn Stage,
     cfg: &PipelineConfig,
@@ -204,11 +210,7 @@ fn run_stage_unchecked(
     opts: &RunOptions,
 ) -> Result<Vec<PartOutcome>> {
     let shards = shard_count(cfg, opts);
-    let selected: Vec<u32> = match opts.shard {
-        Some((i, _)) => vec![i],
-        None => (0..shards).collect(),
-    };
-    check_shard_count(stage, root, shards, opts)?;
+    let selected = selected_shards(opts, shards);
     let out_dir = root.join(stage.output());
     let hash = config_hash(stage, cfg);
     let spec = dataset::spec(stage.output())?;
