@@ -2,7 +2,7 @@
 //! sets (P′_t, its Gaussians) hold mostly the same rows from one step to the next, so each
 //! row is stored once for the run of consecutive steps over which it is present with
 //! unchanged values: `episode_id, first_step, last_step, point, <values>`, sorted by
-//! (episode_id, first_step, point). The set at step t is the rows with
+//! (episode_id, point, first_step) so a row's unchanged columns sit together and compress. The set at step t is the rows with
 //! first_step ≤ t ≤ last_step; `point` (the row's index in the episode's B_t, in
 //! `point_cloud` order) orders it. Storage grows with what changes, not with Σ_t |P′_t|.
 

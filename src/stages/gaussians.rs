@@ -11,7 +11,7 @@ use anyhow::{bail, Result};
 use arrow::array::{ArrayRef, FixedSizeListArray, Float32Array, RecordBatch, UInt32Array, UInt8Array};
 
 use crate::dataset::arrays::{fixed_size_list, spec_type};
-use crate::dataset::intervals::IntervalWriter;
+use crate::dataset::intervals::{for_each_step, IntervalWriter};
 use crate::dataset::{self, column, DatasetSpec, PartWriter};
 use crate::gaussians::{GaussianInitialiser, GaussianParams};
 use crate::pipeline::{PipelineConfig, ShardContext, ShardOutput, Stage, StageName};
@@ -22,7 +22,6 @@ pub struct GaussiansStage;
 
 /// Steps of an interval dataset (`primitives`, `gaussians`) one at a time; the render
 /// stage reads each step's Gaussians through it.
-pub use crate::dataset::intervals::for_each_step;
 
 impl Stage for GaussiansStage {
     fn name(&self) -> StageName {

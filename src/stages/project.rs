@@ -68,7 +68,7 @@ pub fn project_view(v: &ViewRow, max_depth: f64) -> (StepPoints, u64) {
 
 /// The camera centre and the world points (with colours) of the panorama the simulator
 /// renders at an agent pose, as `simulate` + `project` make them for one step (views in
-/// order, row-major pixels, valid depth only). For tests and benchmarks that need a real
+/// order, row-major pixels, valid depth only; no voxel downsampling). For tests and benchmarks that need a real
 /// episode's B_t without files.
 pub fn simulated_step_points(
     scene: &crate::sim::Scene,
@@ -76,23 +76,22 @@ pub fn simulated_step_points(
     position: [f64; 3],
     heading: f64,
 ) -> ([f64; 3], Vec<[f32; 3]>, Vec<[u8; 3]>) {
-    let intr = rig.intrinsics;
     let views = crate::sim::render_panorama(scene, rig, position, heading);
     let mut xyz = Vec::new();
     let mut rgb = Vec::new();
-    for (v, view) in views.iter().enumerate() {
-        let pose = rig.pose(position, heading, v as u32);
-        for i in 0..intr.height {
-            for j in 0..intr.width {
-                let d = view.depth[(i * intr.width + j) as usize];
-                if valid_depth(d, rig.max_depth) {
-                    let p = pixel_to_world(&intr, &pose, j, i, d as f64);
-                    xyz.push([p.x as f32, p.y as f32, p.z as f32]);
-                    let k = 3 * (i * intr.width + j) as usize;
-                    rgb.push([view.rgb[k], view.rgb[k + 1], view.rgb[k + 2]]);
-                }
-            }
-        }
+    for (v, view) in views.into_iter().enumerate() {
+        let row = ViewRow {
+            episode_id: String::new(),
+            step: 0,
+            view: v as u32,
+            pose: rig.pose(position, heading, v as u32),
+            intrinsics: rig.intrinsics,
+            rgb: view.rgb,
+            depth: view.depth,
+        };
+        let (points, _) = project_view(&row, rig.max_depth);
+        xyz.extend(points.xyz);
+        rgb.extend(points.rgb);
     }
     let t = rig.pose(position, heading, 0).translation;
     ([t.x, t.y, t.z], xyz, rgb)

@@ -14,8 +14,9 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use super::episodes::{scene_house, scene_index};
-use super::gaussians::{decode_gaussians, for_each_step};
+use super::gaussians::decode_gaussians;
 use crate::dataset::arrays::{fixed_size_list, list, spec_type};
+use crate::dataset::intervals::for_each_step;
 use crate::dataset::trajectories::{read_step_context, StepContext};
 use crate::dataset::{self, PartWriter};
 use crate::geometry::{Intrinsics, Pose};

@@ -3,8 +3,8 @@
 //! step, and a grid takes those changes in place (kiddo's mutable tree panics when many
 //! points share one coordinate, which projected planes do).
 
-use super::cellhash::CellMap;
 use super::d2;
+use super::CellMap;
 
 pub type Cell = [i32; 3];
 

@@ -21,9 +21,9 @@
 
 use rayon::prelude::*;
 
-use super::cellhash::{CellMap, CellSet};
 use super::grid::PointGrid;
-use super::{density_of, near_occupied, quantile, voxel_key, within_radius, StqParams, StqResult};
+use super::{density_of, eq4_neighbourhood, near_occupied, quantile, voxel_key, within_radius, StqParams, StqResult};
+use super::{CellMap, CellSet};
 
 type Voxel = (i32, i32, i32);
 
@@ -87,8 +87,8 @@ impl IncrementalStq {
         let (entering, leaving) = self.move_window(&centre);
         let flipped = self.update_occupancy(&entering, &leaving);
         let (added, removed) = self.update_search(&entering, &leaving, &flipped);
-        self.update_neighbours(&added, &removed);
-        self.sample()
+        let survivors = self.update_neighbours(&added, &removed);
+        self.sample(&survivors)
     }
 
     /// Points that enter and leave the window, ascending.
@@ -151,19 +151,9 @@ impl IncrementalStq {
     /// ascending.
     fn update_search(&mut self, entering: &[u32], leaving: &[u32], flipped: &[Voxel]) -> (Vec<u32>, Vec<u32>) {
         let params = &self.params;
-        let reach = (params.epsilon / params.voxel + 0.5).floor() as i32 + 1;
         let mut dirty: CellSet<Voxel> = CellSet::default();
         for v in flipped {
-            for i in -reach..=reach {
-                for j in -reach..=reach {
-                    for k in -reach..=reach {
-                        let w = (v.0 + i, v.1 + j, v.2 + k);
-                        if self.occupancy.contains_key(&w) {
-                            dirty.insert(w);
-                        }
-                    }
-                }
-            }
+            dirty.extend(eq4_neighbourhood(*v, params).filter(|w| self.occupancy.contains_key(w)));
         }
         let mut retest: Vec<u32> = entering.to_vec();
         for v in &dirty {
@@ -203,7 +193,8 @@ impl IncrementalStq {
     /// changes can reach: new survivors and those that lost a neighbour are re-queried;
     /// those with a newcomer within their K-th distance merge the newcomers into their list
     /// (the K nearest of S ∪ A are the K nearest of (K nearest of S) ∪ A).
-    fn update_neighbours(&mut self, added: &[u32], removed: &[u32]) {
+    /// Returns the survivors' ids, ascending.
+    fn update_neighbours(&mut self, added: &[u32], removed: &[u32]) -> Vec<u32> {
         self.survivors.remove(removed, &self.xyz);
         for &i in added {
             self.survivors.insert(i, &self.xyz[i as usize]);
@@ -214,7 +205,7 @@ impl IncrementalStq {
         self.tune_grid(&all, k);
         let kk = self.params.k;
         let rows: Vec<(u32, Vec<(f32, u32)>)> = if k != self.k {
-            all.into_par_iter().with_min_len(256).map(|i| (i, self.survivors.nearest(&self.xyz, i, k))).collect()
+            all.par_iter().with_min_len(256).map(|&i| (i, self.survivors.nearest(&self.xyz, i, k))).collect()
         } else if added.is_empty() && removed.is_empty() {
             Vec::new()
         } else {
@@ -231,9 +222,9 @@ impl IncrementalStq {
                 newcomers.insert(i, &self.xyz[i as usize]);
             }
             let old = self.k;
-            all.into_par_iter()
+            all.par_iter()
                 .with_min_len(1024)
-                .filter_map(|i| {
+                .filter_map(|&i| {
                     let list = &self.neighbours[i as usize * kk..i as usize * kk + old];
                     if is_added[i as usize] || (!removed.is_empty() && list.iter().any(|&j| is_removed[j as usize])) {
                         return Some((i, self.survivors.nearest(&self.xyz, i, k)));
@@ -251,6 +242,7 @@ impl IncrementalStq {
                 *slot = j;
             }
         }
+        all
     }
 
     /// The K nearest of survivor `i` with this step's newcomers merged in, or None when no
@@ -321,11 +313,10 @@ impl IncrementalStq {
     }
 
     /// Γ ∪ Λ over the current survivors.
-    fn sample(&self) -> StqResult {
+    fn sample(&self, ids: &[u32]) -> StqResult {
         if self.occupied_voxels == 0 {
             return StqResult::default();
         }
-        let ids = self.survivor_ids();
         let dens: Vec<f32> = ids.iter().map(|&i| self.density[i as usize]).collect();
         let threshold = quantile(&dens, self.params.density_quantile);
         let (k, kk) = (self.k, self.params.k);

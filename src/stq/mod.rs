@@ -19,11 +19,13 @@ use std::num::NonZeroUsize;
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
 
-mod cellhash;
 mod grid;
 mod incremental;
 
-use cellhash::{CellMap, CellSet};
+/// Hash maps keyed by grid cells and voxels: FxHash, far cheaper than SipHash for small
+/// integer keys, and deterministic.
+pub(crate) type CellMap<K, V> = rustc_hash::FxHashMap<K, V>;
+pub(crate) type CellSet<K> = rustc_hash::FxHashSet<K>;
 
 pub use grid::PointGrid;
 pub use incremental::IncrementalStq;
@@ -102,20 +104,19 @@ pub fn near_occupied(p: &[f32; 3], params: &StqParams, occupied: impl Fn(&(i32, 
     if occupied(&key) && d2(p, &voxel_centre(key, s)) < eps2 {
         return true;
     }
+    eq4_neighbourhood(key, params).any(|v| v != key && occupied(&v) && d2(p, &voxel_centre(v, s)) < eps2)
+}
+
+/// The voxels whose centres can be within ε of a point in voxel `key` (a cube around it).
+/// The incremental sampler re-tests the points of these voxels around every voxel whose
+/// occupied state flipped, so both paths must use this one neighbourhood.
+pub(crate) fn eq4_neighbourhood(key: (i32, i32, i32), params: &StqParams) -> impl Iterator<Item = (i32, i32, i32)> {
     // A centre `m` voxels away along an axis is at least (|m| − ½)·s away; one more voxel
     // of margin covers rounding.
-    let reach = (params.epsilon / s + 0.5).floor() as i32 + 1;
-    for i in -reach..=reach {
-        for j in -reach..=reach {
-            for k in -reach..=reach {
-                let v = (key.0 + i, key.1 + j, key.2 + k);
-                if (i, j, k) != (0, 0, 0) && occupied(&v) && d2(p, &voxel_centre(v, s)) < eps2 {
-                    return true;
-                }
-            }
-        }
-    }
-    false
+    let reach = (params.epsilon / params.voxel + 0.5).floor() as i32 + 1;
+    (-reach..=reach).flat_map(move |i| {
+        (-reach..=reach).flat_map(move |j| (-reach..=reach).map(move |k| (key.0 + i, key.1 + j, key.2 + k)))
+    })
 }
 
 /// How many points each voxel holds.
@@ -125,17 +126,6 @@ fn voxel_counts(points: &[[f32; 3]], params: &StqParams) -> CellMap<(i32, i32, i
         *counts.entry(voxel_key(p, params.voxel)).or_default() += 1;
     }
     counts
-}
-
-/// Centres of the occupied voxels, in key order.
-pub fn occupied_centres(points: &[[f32; 3]], params: &StqParams) -> Vec<[f32; 3]> {
-    let mut keys: Vec<(i32, i32, i32)> = voxel_counts(points, params)
-        .into_iter()
-        .filter(|&(_, c)| c >= params.occupancy_min_points)
-        .map(|(k, _)| k)
-        .collect();
-    keys.sort_unstable();
-    keys.into_iter().map(|k| voxel_centre(k, params.voxel)).collect()
 }
 
 /// Density 1/Σ_j D_ij of a point from its neighbours' squared distances, summed in f64 in
