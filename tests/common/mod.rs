@@ -45,9 +45,16 @@ pub fn skip_gpu_tests() -> bool {
             panic!("UNITEDVLN_REQUIRE_GPU=1 but there is no GPU adapter: {e}")
         }
         Err(_) => {
-            eprintln!(
-                "GPU test skipped: no Vulkan adapter (install one with `apt-get install libvulkan1 mesa-vulkan-drivers`; UNITEDVLN_REQUIRE_GPU=1 makes this a failure)"
-            );
+            // Once per test binary, and past the test harness's output capture (which hides
+            // what passing tests print), so the user sees why the GPU tests did not run.
+            static SAID: std::sync::Once = std::sync::Once::new();
+            SAID.call_once(|| {
+                use std::io::Write;
+                let _ = writeln!(
+                    std::io::stderr(),
+                    "GPU tests skipped: no Vulkan adapter (install one with `apt-get install libvulkan1 mesa-vulkan-drivers`; UNITEDVLN_REQUIRE_GPU=1 makes this a failure)"
+                );
+            });
             true
         }
     }
