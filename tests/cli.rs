@@ -78,21 +78,14 @@ fn splat_renders_a_recorded_step_from_a_dataset_directory() {
     let r = common::unitedvln(&["splat", "--gaussians", gs, "--episode", episode, "--out", views.to_str().unwrap()]);
     assert!(!r.status.success());
     assert!(String::from_utf8_lossy(&r.stderr).contains("--step"), "{}", String::from_utf8_lossy(&r.stderr));
-    let ok = common::unitedvln(&[
-        "splat",
-        "--gaussians",
-        gs,
-        "--episode",
-        episode,
-        "--step",
-        "1",
-        "--cameras",
-        "recorded",
-        "--device",
-        "cpu",
-        "--out",
-        views.to_str().unwrap(),
-    ]);
+    // Step 1 of the episode on the CPU, with the given cameras (default: the candidates).
+    let splat_step = |cameras: &[&str], out: &std::path::Path| {
+        let mut args = vec!["splat", "--gaussians", gs, "--episode", episode, "--step", "1", "--device", "cpu"];
+        args.extend_from_slice(cameras);
+        args.extend_from_slice(&["--out", out.to_str().unwrap()]);
+        common::unitedvln(&args)
+    };
+    let ok = splat_step(&["--cameras", "recorded"], &views);
     common::ok(&ok);
     let listing = String::from_utf8_lossy(&ok.stdout).to_string();
     assert!(listing.contains("view-011.png: recorded view 11"), "{listing}");
@@ -101,19 +94,7 @@ fn splat_renders_a_recorded_step_from_a_dataset_directory() {
     assert_eq!((w, h), (32, 32));
     let distinct: std::collections::BTreeSet<[u8; 3]> = rgb.chunks(3).map(|c| [c[0], c[1], c[2]]).collect();
     assert!(distinct.len() > 50, "a meaningful view, not one colour: {} colours", distinct.len());
-    let ok = common::unitedvln(&[
-        "splat",
-        "--gaussians",
-        gs,
-        "--episode",
-        episode,
-        "--step",
-        "1",
-        "--device",
-        "cpu",
-        "--out",
-        dir.path().join("cands").to_str().unwrap(),
-    ]);
+    let ok = splat_step(&[], &dir.path().join("cands"));
     common::ok(&ok);
     assert!(String::from_utf8_lossy(&ok.stdout).contains("candidate 0"), "default cameras are the candidates");
 }
