@@ -7,7 +7,7 @@ use std::time::Instant;
 use unitedvln::geometry::Pose;
 use unitedvln::pipeline::PipelineConfig;
 use unitedvln::sim::{render_panorama, Rig, Scene};
-use unitedvln::stages::episodes::{plan_scene, scene_house};
+use unitedvln::world::simulator::{plan_scene, scene_house};
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));

@@ -24,9 +24,9 @@ use unitedvln::render::splat::{
     self, Gaussians, SplatCamera, SplatImage, SplatSettings, ALPHA_THRESHOLD, TRANSMITTANCE_MIN,
 };
 use unitedvln::sim::render_panorama;
-use unitedvln::stages::episodes::{plan_scene, scene_house};
 use unitedvln::stages::project::project_view;
 use unitedvln::stq::search_then_query;
+use unitedvln::world::simulator::{plan_scene, scene_house};
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));

@@ -6,7 +6,7 @@ use nalgebra::{Point3, Vector3};
 use unitedvln::geometry::{forward_of, heading_of, pixel_to_world, view_heading, world_to_pixel};
 use unitedvln::pipeline::PipelineConfig;
 use unitedvln::sim::{self, candidates, render_panorama, House, HouseParams};
-use unitedvln::stages::episodes::{plan_scene, scene_house};
+use unitedvln::world::simulator::{plan_scene, scene_house};
 
 #[test]
 fn same_seed_gives_byte_identical_parquet_whatever_the_thread_count() {
@@ -168,7 +168,7 @@ fn candidates_are_navigable_and_within_range() {
     let house = scene_house(&cfg, 0);
     let ep = &plan_scene(&cfg, 0, &house).unwrap()[0].episode;
     for (w, &h) in ep.waypoints.iter().zip(&ep.headings) {
-        let cands = candidates(&house, *w, h, 0.25, 3.0);
+        let cands = candidates(&house.nav, *w, h, 0.25, 3.0);
         assert!(!cands.is_empty() && cands.len() <= 5);
         for c in &cands {
             assert!((0.25..=3.0).contains(&c.distance));

@@ -6,9 +6,9 @@ mod common;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use unitedvln::pipeline::PipelineConfig;
-use unitedvln::stages::episodes::{plan_scene, scene_house};
 use unitedvln::stages::project::simulated_step_points;
 use unitedvln::stq::{search_then_query, voxel_key, within_radius, IncrementalStq, StqParams, StqResult};
+use unitedvln::world::simulator::{plan_scene, scene_house};
 
 fn d2(a: &[f32; 3], b: &[f32; 3]) -> f32 {
     (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)

@@ -2,8 +2,8 @@
 
 use unitedvln::pipeline::PipelineConfig;
 use unitedvln::sim::episode::step_headings;
-use unitedvln::stages::episodes::{plan_scene, scene_house};
 use unitedvln::stages::project::simulated_step_points;
+use unitedvln::world::simulator::{plan_scene, scene_house};
 
 /// A step: camera centre, new points, their colours.
 pub type Step = ([f64; 3], Vec<[f32; 3]>, Vec<[u8; 3]>);

@@ -1,6 +1,8 @@
 //! Datasets: their schemas and the Parquet reading and writing every stage shares.
 
 pub mod arrays;
+pub mod episodes;
+pub mod gaussians;
 pub mod intervals;
 pub mod io;
 pub mod schema;

@@ -139,6 +139,12 @@ impl Pose {
     }
 }
 
+/// Whether a depth reading is a measurement: finite, positive, and within the maximum.
+#[inline]
+pub fn valid_depth(d: f32, max_depth: f64) -> bool {
+    d.is_finite() && d > 0.0 && (d as f64) <= max_depth
+}
+
 /// World point of pixel `(j, i)`'s centre at planar depth `depth` seen by `pose` (Eq. 1).
 #[inline]
 pub fn pixel_to_world(intr: &Intrinsics, pose: &Pose, j: u32, i: u32, depth: f64) -> Point3<f64> {

@@ -48,6 +48,10 @@ pub struct PipelineConfig {
     #[serde(default)]
     pub simulator: SimulatorConfig,
     #[serde(default)]
+    pub world: WorldConfig,
+    #[serde(default)]
+    pub vlnce: VlnceConfig,
+    #[serde(default)]
     pub project: ProjectConfig,
     #[serde(default)]
     pub stq: crate::stq::StqParams,
@@ -129,6 +133,90 @@ impl Default for SimulatorConfig {
             goal_radius: 3.0,
             candidate_min: 0.25,
             candidate_max: 3.0,
+        }
+    }
+}
+
+/// Where observations come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WorldKind {
+    /// The embedded simulator's procedural houses (`[simulator]`).
+    Simulator,
+    /// Triangle-mesh scenes (GLB, PLY, OBJ) under `world.scenes_dir`, with VLN-CE episode
+    /// files (`[vlnce]`).
+    Mesh,
+}
+
+/// The frame of a mesh file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum UpAxisChoice {
+    /// z up for `mp3d/` scene ids (Matterport3D GLBs), y up otherwise.
+    Auto,
+    Y,
+    Z,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MissingScenes {
+    /// An episode whose scene file is missing is an error naming both.
+    Error,
+    /// Such episodes are left out and counted in the stage's stats.
+    Skip,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WorldConfig {
+    pub kind: WorldKind,
+    /// Mesh worlds: a scene id (`mp3d/<scan>/<scan>.glb`) names the file
+    /// `scenes_dir/<scene id>`, habitat's `data/scene_datasets` layout. Relative paths are
+    /// taken from the working directory.
+    pub scenes_dir: PathBuf,
+    pub up_axis: UpAxisChoice,
+    /// Agent height for head room on the nav grid, metres (VLN-CE: 0.88).
+    pub agent_height: f64,
+    /// Steepest walkable floor, degrees.
+    pub max_slope_deg: f64,
+    pub missing_scenes: MissingScenes,
+}
+
+impl Default for WorldConfig {
+    fn default() -> Self {
+        WorldConfig {
+            kind: WorldKind::Simulator,
+            scenes_dir: PathBuf::from("data/scene_datasets"),
+            up_axis: UpAxisChoice::Auto,
+            agent_height: 0.88,
+            max_slope_deg: 30.0,
+            missing_scenes: MissingScenes::Error,
+        }
+    }
+}
+
+/// VLN-CE episode files (R2R-CE, RxR-CE) for mesh worlds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VlnceConfig {
+    /// The dataset folder (`data/datasets/R2R_VLNCE_v1-3_preprocessed`, holding
+    /// `{split}/{split}.json.gz`) or one episode file.
+    pub path: PathBuf,
+    pub splits: Vec<String>,
+    /// Scans to keep (`17DRP5sb8fy` or a whole scene id); empty keeps all.
+    pub scenes: Vec<String>,
+    /// Episodes to keep per split, in file order; 0 keeps all.
+    pub limit: i64,
+}
+
+impl Default for VlnceConfig {
+    fn default() -> Self {
+        VlnceConfig {
+            path: PathBuf::from("data/datasets/R2R_VLNCE_v1-3_preprocessed"),
+            splits: vec!["val_unseen".into()],
+            scenes: Vec::new(),
+            limit: 0,
         }
     }
 }
@@ -227,6 +315,17 @@ impl PipelineConfig {
         }
         if s.split.is_empty() {
             bail!("simulator.split must not be empty");
+        }
+        let w = &self.world;
+        positive_f("world.agent_height", w.agent_height)?;
+        if !(w.max_slope_deg.is_finite() && w.max_slope_deg > 0.0 && w.max_slope_deg < 90.0) {
+            bail!("world.max_slope_deg must be in (0, 90) degrees (got {})", w.max_slope_deg);
+        }
+        if w.kind == WorldKind::Mesh && self.vlnce.splits.is_empty() {
+            bail!("vlnce.splits is empty: name at least one split (train, val_seen, val_unseen, ...)");
+        }
+        if self.vlnce.limit < 0 {
+            bail!("vlnce.limit must be 0 (all) or positive (got {})", self.vlnce.limit);
         }
         if !(self.project.voxel_size.is_finite() && self.project.voxel_size >= 0.0) {
             bail!(

@@ -5,7 +5,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::house::House;
-use super::navmap::polyline_length;
+use super::navmap::{polyline_length, NavMap};
 use crate::geometry::{forward_of, heading_of, wrap_angle};
 
 /// Limits of an episode's reference path.
@@ -223,7 +223,7 @@ fn describe(house: &House, path: &[(f64, f64)], rng: &mut ChaCha8Rng) -> String 
 /// reports them: 120 headings (3° bins) are scored by how far one can walk straight,
 /// then non-maximum suppression keeps the longest ones at least 45° apart. Each candidate
 /// sits at min(free distance, max) metres, and only those at ≥ min metres are kept.
-pub fn candidates(house: &House, position: [f64; 3], heading: f64, min: f64, max: f64) -> Vec<Candidate> {
+pub fn candidates(nav: &NavMap, position: [f64; 3], heading: f64, min: f64, max: f64) -> Vec<Candidate> {
     const BINS: usize = 120;
     const MAX_CANDIDATES: usize = 5;
     let sep = 45f64.to_radians();
@@ -233,7 +233,7 @@ pub fn candidates(house: &House, position: [f64; 3], heading: f64, min: f64, max
             // Bin b looks b·3° clockwise of the heading.
             let angle = b as f64 * std::f64::consts::TAU / BINS as f64;
             let dir = forward_of(heading - angle);
-            (angle, house.nav.free_distance(p, dir, max))
+            (angle, nav.free_distance(p, dir, max))
         })
         .collect();
     let mut order: Vec<usize> = (0..BINS).collect();

@@ -14,9 +14,9 @@ use crate::dataset::{self, open_part, PartWriter};
 use crate::encoder::preprocess::{clip_preprocess, short_side_size};
 use crate::encoder::{ClipConfig, ClipVision, PatchFeatures, Weights};
 use crate::geometry::heading_of;
+use crate::geometry::valid_depth;
 use crate::pipeline::{PipelineConfig, ShardContext, ShardOutput, Stage, StageName};
 use crate::progress::Progress;
-use crate::stages::project::valid_depth;
 
 /// `[encoder]` in the pipeline TOML.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -6,53 +6,16 @@
 
 use std::sync::Arc;
 
-use anyhow::{anyhow, Result};
-use arrow::array::{ArrayRef, Float32Array, RecordBatch, StringArray, UInt32Array};
+use anyhow::Result;
+use arrow::array::{ArrayRef, Float32Array, Int64Array, RecordBatch, StringArray, UInt32Array};
 
 use crate::dataset::arrays::{fixed_size_list, item_type, list, spec_type};
 use crate::dataset::{self, PartWriter};
 use crate::pipeline::{shard_of, PipelineConfig, ShardContext, ShardOutput, Stage, StageName};
-use crate::sim::{self, episode::step_headings, sample_episode, Episode, House};
+use crate::sim::episode::step_headings;
+use crate::world::simulator::{plan_scene, scene_house, PlannedEpisode};
 
 pub struct EpisodesStage;
-
-/// One planned episode of a simulator scene.
-#[derive(Debug, Clone)]
-pub struct PlannedEpisode {
-    pub episode_id: String,
-    pub scene_id: String,
-    pub episode: Episode,
-}
-
-/// The house of scene `k` of the config's simulator.
-pub fn scene_house(cfg: &PipelineConfig, k: u32) -> House {
-    House::generate(sim::scene_seed(cfg.simulator.seed, k), &cfg.house_params())
-}
-
-/// Index of a scene id among the config's simulator scenes.
-pub fn scene_index(cfg: &PipelineConfig, scene_id: &str) -> Option<u32> {
-    (0..cfg.simulator.scenes as u32).find(|&k| sim::scene_id(cfg.simulator.seed, k) == scene_id)
-}
-
-/// The episodes of one scene, in id order.
-pub fn plan_scene(cfg: &PipelineConfig, k: u32, house: &House) -> Result<Vec<PlannedEpisode>> {
-    let scene_id = sim::scene_id(cfg.simulator.seed, k);
-    let params = cfg.episode_params();
-    let mut out = Vec::new();
-    for j in 0..cfg.simulator.episodes_per_scene as u32 {
-        // A few seeds per episode slot: a small house can fail to fit a path in max_steps.
-        let episode = (0..64u32)
-            .find_map(|attempt| sample_episode(house, sim::scene_seed(house.seed, 1000 + j * 64 + attempt), &params))
-            .ok_or_else(|| {
-                anyhow!(
-                    "scene {scene_id}: no episode fits simulator.max_steps = {} (raise it)",
-                    cfg.simulator.max_steps
-                )
-            })?;
-        out.push(PlannedEpisode { episode_id: sim::episode_id(&scene_id, j), scene_id: scene_id.clone(), episode });
-    }
-    Ok(out)
-}
 
 impl Stage for EpisodesStage {
     fn name(&self) -> StageName {
@@ -119,6 +82,10 @@ fn episodes_batch(
         Arc::new(Float32Array::from_iter_values(eps.iter().map(|_| cfg.simulator.goal_radius as f32))),
         Arc::new(Float32Array::from_iter_values(eps.iter().map(|e| e.episode.geodesic_distance as f32))),
         Arc::new(UInt32Array::from_iter_values(eps.iter().map(|e| e.episode.waypoints.len() as u32))),
+        strings(&|_| "en-US".to_string()),
+        Arc::new(Int64Array::new_null(eps.len())),
+        Arc::new(StringArray::new_null(eps.len())),
+        Arc::new(StringArray::new_null(eps.len())),
     ];
     debug_assert!(eps.iter().all(|e| step_headings(e.episode.headings[0], &e.episode.waypoints) == e.episode.headings));
     Ok(RecordBatch::try_new(schema, columns)?)

@@ -11,7 +11,7 @@ use rayon::prelude::*;
 
 use crate::dataset::trajectories::{decode_views, ViewRow};
 use crate::dataset::{self, open_part, PartWriter};
-use crate::geometry::pixel_to_world;
+use crate::geometry::{pixel_to_world, valid_depth};
 use crate::pipeline::{PipelineConfig, ShardContext, ShardOutput, Stage, StageName};
 use crate::progress::Progress;
 
@@ -37,11 +37,6 @@ impl StepPoints {
     pub fn is_empty(&self) -> bool {
         self.xyz.is_empty()
     }
-}
-
-/// Whether a depth reading is a measurement: finite, positive, and within the maximum.
-pub fn valid_depth(d: f32, max_depth: f64) -> bool {
-    d.is_finite() && d > 0.0 && (d as f64) <= max_depth
 }
 
 /// Projects one view: (points in row-major pixel order, number of invalid depth pixels).

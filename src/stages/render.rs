@@ -13,9 +13,8 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use super::episodes::{scene_house, scene_index};
-use super::gaussians::decode_gaussians;
 use crate::dataset::arrays::{fixed_size_list, list, spec_type};
+use crate::dataset::gaussians::decode_gaussians;
 use crate::dataset::intervals::for_each_step;
 use crate::dataset::trajectories::{read_step_context, StepContext};
 use crate::dataset::{self, PartWriter};
@@ -24,7 +23,7 @@ use crate::pipeline::{PipelineConfig, ShardContext, ShardOutput, Stage, StageNam
 use crate::progress::Progress;
 use crate::render::splat::gpu::GpuOptions;
 use crate::render::splat::{DeviceChoice, SplatCamera, SplatImage, SplatSettings, Splatter};
-use crate::sim::{render_view, House};
+use crate::world::Worlds;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -159,7 +158,7 @@ impl Stage for RenderStage {
         let splatter = Splatter::select(cfg.render.device, &GpuOptions::default())?;
         let spec = dataset::spec("renders")?;
         let mut writer = PartWriter::create(&ctx.output, spec, 64)?;
-        let mut houses: BTreeMap<u32, House> = BTreeMap::new();
+        let mut worlds = Worlds::new(cfg);
         let mut progress =
             Progress::new(format!("render {}/{}", ctx.shard, ctx.shards), contexts.len() as u64, "steps");
         let mut views_done = 0u64;
@@ -172,14 +171,9 @@ impl Stage for RenderStage {
                     traj_path.display()
                 )
             })?;
-            let k = scene_index(cfg, &sc.scene_id).ok_or_else(|| {
-                anyhow!(
-                    "{}: scene '{}' is not a simulator scene of this pipeline: ground truth needs the simulator",
-                    traj_path.display(),
-                    sc.scene_id
-                )
-            })?;
-            let house = houses.entry(k).or_insert_with(|| scene_house(cfg, k));
+            let world = worlds
+                .get(&sc.scene_id)
+                .map_err(|e| anyhow!("{}: episode {id}: ground truth: {e:#}", traj_path.display()))?;
             let visited: Vec<[f64; 3]> =
                 contexts.range((id.to_string(), 0)..=(id.to_string(), step)).map(|(_, s)| s.agent_position).collect();
             let intr = sc.views[0].2;
@@ -194,7 +188,7 @@ impl Stage for RenderStage {
             for (t, target) in targets.iter().enumerate() {
                 for (view, pose) in &target.views {
                     let img = images.next().expect("one image per camera");
-                    let gt = render_view(&house.scene, pose, &intr, cfg.camera.max_depth);
+                    let gt = world.render_view(pose, &intr, cfg.camera.max_depth)?;
                     rows.push(
                         sc,
                         t as u32,

@@ -1,73 +1,21 @@
 //! `simulate` stage (`episodes` → `trajectories`): renders every step's RGB-D panorama
 //! in the embedded simulator and lists the candidate waypoints at that step.
 
-use std::collections::BTreeMap;
-use std::path::Path;
 use std::sync::Arc;
 
 use anyhow::{anyhow, bail, Result};
-use arrow::array::{
-    Array, ArrayRef, FixedSizeListArray, Float32Array, ListArray, RecordBatch, StringArray, UInt32Array, UInt8Array,
-};
+use arrow::array::{Array, ArrayRef, Float32Array, RecordBatch, StringArray, UInt32Array, UInt8Array};
 
-use super::episodes::{scene_house, scene_index};
 use crate::dataset::arrays::{fixed_size_list, item_type, list, spec_type, structs};
-use crate::dataset::{self, column, read_part, PartWriter};
+use crate::dataset::episodes::{read_episodes, EpisodeRow};
+use crate::dataset::{self, PartWriter};
 use crate::geometry::view_heading;
 use crate::pipeline::{PipelineConfig, ShardContext, ShardOutput, Stage, StageName};
 use crate::progress::Progress;
-use crate::sim::{self, candidates, episode::step_headings, render_panorama, Candidate, House};
+use crate::sim::{self, episode::step_headings, Candidate};
+use crate::world::Worlds;
 
 pub struct SimulateStage;
-
-/// An episode as the `episodes` dataset records it.
-#[derive(Debug, Clone)]
-pub struct EpisodeRow {
-    pub episode_id: String,
-    pub scene_id: String,
-    pub split: String,
-    pub reference_path: Vec<[f64; 3]>,
-    pub start_heading: f64,
-}
-
-/// Reads the rows of an `episodes` part.
-pub fn read_episodes(path: &Path) -> Result<Vec<EpisodeRow>> {
-    let spec = dataset::spec("episodes")?;
-    let mut out = Vec::new();
-    for batch in read_part(path, spec)? {
-        let ids = column::<StringArray>(&batch, "episode_id", path)?;
-        let scenes = column::<StringArray>(&batch, "scene_id", path)?;
-        let splits = column::<StringArray>(&batch, "split", path)?;
-        let paths = column::<ListArray>(&batch, "reference_path", path)?;
-        let headings = column::<Float32Array>(&batch, "start_heading", path)?;
-        for r in 0..batch.num_rows() {
-            let row = out.len();
-            let pts = paths.value(r);
-            let pts = pts
-                .as_any()
-                .downcast_ref::<FixedSizeListArray>()
-                .ok_or_else(|| anyhow!("{}: row {row}: reference_path items are not [x, y, z]", path.display()))?;
-            let vals = pts.values().as_any().downcast_ref::<Float32Array>().expect("schema checked");
-            let reference_path: Vec<[f64; 3]> =
-                vals.values().chunks(3).map(|c| [c[0] as f64, c[1] as f64, c[2] as f64]).collect();
-            if reference_path.is_empty() {
-                bail!("{}: row {row}: reference_path is empty", path.display());
-            }
-            let h = headings.value(r);
-            if !h.is_finite() {
-                bail!("{}: row {row}: start_heading is not finite", path.display());
-            }
-            out.push(EpisodeRow {
-                episode_id: ids.value(r).to_string(),
-                scene_id: scenes.value(r).to_string(),
-                split: splits.value(r).to_string(),
-                reference_path,
-                start_heading: h as f64,
-            });
-        }
-    }
-    Ok(out)
-}
 
 impl Stage for SimulateStage {
     fn name(&self) -> StageName {
@@ -92,22 +40,15 @@ impl Stage for SimulateStage {
         let mut writer = PartWriter::create(&ctx.output, spec, rig.views as usize)?;
         let total_steps: usize = episodes.iter().map(|e| e.reference_path.len()).sum();
         let mut progress = Progress::new(format!("simulate {}/{}", ctx.shard, ctx.shards), total_steps as u64, "steps");
-        let mut houses: BTreeMap<u32, House> = BTreeMap::new();
+        let mut worlds = Worlds::new(cfg);
         for (row, ep) in episodes.iter().enumerate() {
-            let k = scene_index(cfg, &ep.scene_id).ok_or_else(|| {
-                anyhow!(
-                    "{}: row {row}: scene '{}' is not one of this pipeline's simulator scenes (simulator.seed = {}, scenes = {})",
-                    input.display(),
-                    ep.scene_id,
-                    cfg.simulator.seed,
-                    cfg.simulator.scenes
-                )
-            })?;
-            let house = houses.entry(k).or_insert_with(|| scene_house(cfg, k));
+            let world = worlds
+                .get(&ep.scene_id)
+                .map_err(|e| anyhow!("{}: row {row} (episode {}): {e:#}", input.display(), ep.episode_id))?;
             let headings = step_headings(ep.start_heading, &ep.reference_path);
             for (step, (&pos, &heading)) in ep.reference_path.iter().zip(&headings).enumerate() {
-                let views = render_panorama(&house.scene, &rig, pos, heading);
-                let cands = candidates(house, pos, heading, cfg.simulator.candidate_min, cfg.simulator.candidate_max);
+                let views = world.render_panorama(&rig, pos, heading)?;
+                let cands = world.candidates(pos, heading, cfg.simulator.candidate_min, cfg.simulator.candidate_max);
                 let batch = step_batch(writer.schema(), cfg, ep, step as u32, pos, heading, &views, &cands)?;
                 writer.write(&batch)?;
                 writer.flush()?;

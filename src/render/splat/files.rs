@@ -127,7 +127,7 @@ pub fn load_gaussians(path: &Path, episode: Option<&str>, step: Option<u32>) -> 
         let order = UInt32Array::from_iter_values(keys.iter().map(|k| k.2));
         rows = arrow::compute::take_record_batch(&rows, &order)?;
     }
-    let all = crate::stages::gaussians::decode_gaussians(&rows, path)?;
+    let all = crate::dataset::gaussians::decode_gaussians(&rows, path)?;
     if all.is_empty() {
         bail!(
             "{}: no Gaussians{}",
