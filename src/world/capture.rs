@@ -640,6 +640,9 @@ mod tests {
         assert_eq!(cap.frames[0].depth[0], (500.0 * 0.00025) as f32);
         assert_eq!(cap.frames[0].intrinsics, K);
         assert_eq!(cap.frames[2].intrinsics, Intrinsics { fx: 20.0, cy: 5.5, ..K });
+        // The caller's scale wins over the file's.
+        let opts = CaptureOptions { depth_scale: Some(0.001), ..Default::default() };
+        assert_eq!(CaptureIndex::open(&path, &opts).unwrap().load_frame(0).unwrap().depth[0], 0.5);
     }
 
     #[test]
