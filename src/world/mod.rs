@@ -3,7 +3,9 @@
 //! and geodesic distances). `simulate` and the ground truth of `render` go through
 //! [`World`] and nothing else, so every kind of world feeds the same datasets.
 
+pub mod capture;
 pub mod simulator;
+pub mod vlnce;
 
 use std::collections::BTreeMap;
 
