@@ -16,3 +16,4 @@ pub mod report;
 pub mod sim;
 pub mod stages;
 pub mod stq;
+pub mod world;

@@ -43,6 +43,35 @@ impl NavMap {
         map
     }
 
+    /// A map from per-cell flags (row-major over x then z, `navigable[j * nx + i]`), with no
+    /// rooms: for floors cast from meshes rather than built from a house plan.
+    pub fn from_flags(x0: f64, z0: f64, cell: f64, nx: usize, nz: usize, navigable: Vec<bool>) -> NavMap {
+        assert_eq!(navigable.len(), nx * nz, "one flag per cell");
+        NavMap { x0, z0, cell, nx, nz, navigable, room: vec![-1; nx * nz] }
+    }
+
+    /// Keeps only the cells joined to `(i, j)` (8-connected, no cutting corners, as paths
+    /// move); returns how many there are (0 when `(i, j)` itself is not navigable).
+    pub fn keep_component_of(&mut self, i: usize, j: usize) -> usize {
+        let mut keep = vec![false; self.nx * self.nz];
+        let mut size = 0;
+        if i < self.nx && j < self.nz && self.navigable(i, j) {
+            keep[j * self.nx + i] = true;
+            let mut stack = vec![(i, j)];
+            while let Some((ci, cj)) = stack.pop() {
+                size += 1;
+                for (ni, nj, _) in self.neighbours(ci, cj) {
+                    if !keep[nj * self.nx + ni] {
+                        keep[nj * self.nx + ni] = true;
+                        stack.push((ni, nj));
+                    }
+                }
+            }
+        }
+        self.navigable = keep;
+        size
+    }
+
     pub fn cells(&self) -> impl Iterator<Item = (usize, usize)> + '_ {
         (0..self.nz).flat_map(move |j| (0..self.nx).map(move |i| (i, j)))
     }
