@@ -178,8 +178,14 @@ pub struct WorldConfig {
     pub up_axis: UpAxisChoice,
     /// Agent height for head room on the nav grid, metres (VLN-CE: 0.88).
     pub agent_height: f64,
-    /// Steepest walkable floor, degrees.
+    /// Clearance the agent keeps from walls, metres (VLN-CE: 0.1).
+    pub agent_radius: f64,
+    /// Nav grid cell, metres (habitat's navmesh cell: 0.05).
+    pub nav_cell: f64,
+    /// Steepest walkable floor, degrees (habitat: 45).
     pub max_slope_deg: f64,
+    /// Highest step between neighbouring floor cells, metres (habitat's agent_max_climb: 0.2).
+    pub step_height: f64,
     pub missing_scenes: MissingScenes,
 }
 
@@ -190,7 +196,10 @@ impl Default for WorldConfig {
             scenes_dir: PathBuf::from("data/scene_datasets"),
             up_axis: UpAxisChoice::Auto,
             agent_height: 0.88,
-            max_slope_deg: 30.0,
+            agent_radius: 0.1,
+            nav_cell: 0.05,
+            max_slope_deg: 45.0,
+            step_height: 0.2,
             missing_scenes: MissingScenes::Error,
         }
     }
@@ -318,6 +327,9 @@ impl PipelineConfig {
         }
         let w = &self.world;
         positive_f("world.agent_height", w.agent_height)?;
+        positive_f("world.agent_radius", w.agent_radius)?;
+        positive_f("world.nav_cell", w.nav_cell)?;
+        positive_f("world.step_height", w.step_height)?;
         if !(w.max_slope_deg.is_finite() && w.max_slope_deg > 0.0 && w.max_slope_deg < 90.0) {
             bail!("world.max_slope_deg must be in (0, 90) degrees (got {})", w.max_slope_deg);
         }

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{anyhow, bail, Context, Result};
 use sha2::{Digest, Sha256};
 
-pub use config::{PipelineConfig, StageName};
+pub use config::{MissingScenes, PipelineConfig, StageName, UpAxisChoice, WorldKind};
 use manifest::{record_part, Manifest, PartEntry};
 
 use crate::dataset::{self, part_name, part_path, PartInfo};

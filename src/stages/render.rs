@@ -1,6 +1,6 @@
 //! `render` stage (`gaussians`, with the candidates and cameras of `trajectories` →
 //! `renders`): at every step, splats the step's Gaussians at each candidate waypoint (and
-//! optional random targets, supp. B.2) and renders the simulator's ground truth there.
+//! optional random targets, supp. B.2) and renders the world's ground truth there.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -145,8 +145,8 @@ impl Stage for RenderStage {
         Ok(())
     }
     fn config(&self, cfg: &PipelineConfig) -> serde_json::Value {
-        // Ground truth comes from the simulator: its scenes and camera are inputs too.
-        serde_json::json!({ "render": cfg.render, "camera": cfg.camera, "simulator": cfg.simulator })
+        // Ground truth comes from the world: its scenes and camera are inputs too.
+        serde_json::json!({ "render": cfg.render, "camera": cfg.camera, "world": crate::world::world_config(cfg) })
     }
 
     fn run_shard(&self, ctx: &ShardContext) -> Result<ShardOutput> {

@@ -1,5 +1,6 @@
 //! `simulate` stage (`episodes` → `trajectories`): renders every step's RGB-D panorama
-//! in the embedded simulator and lists the candidate waypoints at that step.
+//! in the episode's world (a simulator house or a mesh scene) and lists the candidate
+//! waypoints at that step.
 
 use std::sync::Arc;
 
@@ -28,7 +29,7 @@ impl Stage for SimulateStage {
         "trajectories"
     }
     fn config(&self, cfg: &PipelineConfig) -> serde_json::Value {
-        serde_json::json!({ "simulator": cfg.simulator, "camera": cfg.camera })
+        serde_json::json!({ "world": crate::world::world_config(cfg), "camera": cfg.camera })
     }
 
     fn run_shard(&self, ctx: &ShardContext) -> Result<ShardOutput> {
@@ -48,7 +49,7 @@ impl Stage for SimulateStage {
             let headings = step_headings(ep.start_heading, &ep.reference_path);
             for (step, (&pos, &heading)) in ep.reference_path.iter().zip(&headings).enumerate() {
                 let views = world.render_panorama(&rig, pos, heading)?;
-                let cands = world.candidates(pos, heading, cfg.simulator.candidate_min, cfg.simulator.candidate_max);
+                let cands = world.candidates(pos, heading, cfg.simulator.candidate_min, cfg.simulator.candidate_max)?;
                 let batch = step_batch(writer.schema(), cfg, ep, step as u32, pos, heading, &views, &cands)?;
                 writer.write(&batch)?;
                 writer.flush()?;

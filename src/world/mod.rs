@@ -2,24 +2,64 @@
 //! RGB-D at a pose where it can, and knows where an agent can walk (for candidate waypoints
 //! and geodesic distances). `simulate` and the ground truth of `render` go through
 //! [`World`] and nothing else, so every kind of world feeds the same datasets.
+//!
+//! Two kinds are built here: the embedded simulator's procedural houses and triangle-mesh
+//! scenes (habitat's `data/scene_datasets` files: Matterport3D GLBs, ScanNet PLYs, OBJ).
+//! Posed RGB-D captures ([`capture`]) hold recorded frames only; they are read by their own
+//! reader, not rendered.
 
 pub mod capture;
+pub mod mesh;
 pub mod simulator;
 pub mod vlnce;
 
 use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
 
-use anyhow::{anyhow, Result};
+use anyhow::{anyhow, bail, Result};
 
 use crate::geometry::{Intrinsics, Pose};
-use crate::pipeline::PipelineConfig;
+use crate::pipeline::{PipelineConfig, UpAxisChoice, WorldKind};
 use crate::sim::navmap::NavMap;
 use crate::sim::{self, candidates, Candidate, House, Rig, View};
+use mesh::{MeshOptions, MeshScene, NavParams, UpAxis};
 
 /// One scene the stages observe.
 pub enum World {
     /// A procedural house of the embedded simulator (exact ground truth at any pose).
     House(Box<House>),
+    /// A triangle-mesh scene; its nav grids are cast per storey on first use.
+    Mesh(MeshWorld),
+}
+
+pub struct MeshWorld {
+    pub scene_id: String,
+    pub path: PathBuf,
+    pub scene: MeshScene,
+    nav_params: NavParams,
+    /// (floor height of the storey, its grid).
+    storeys: Mutex<Vec<(f64, std::sync::Arc<NavMap>)>>,
+}
+
+/// Floors this close in height are one storey (stairs and ramps aside, storeys of a house
+/// are metres apart; floor noise of a scan is centimetres).
+const STOREY_TOLERANCE: f64 = 0.5;
+
+impl MeshWorld {
+    /// The nav grid of the storey whose floor is at `position`.
+    pub fn nav_at(&self, position: [f64; 3]) -> Result<std::sync::Arc<NavMap>> {
+        let mut storeys = self.storeys.lock().expect("nav grid lock");
+        if let Some((_, nav)) = storeys.iter().find(|(y, _)| (y - position[1]).abs() < STOREY_TOLERANCE) {
+            return Ok(nav.clone());
+        }
+        let nav = std::sync::Arc::new(
+            mesh::nav_grid(&self.scene, &self.nav_params, position)
+                .map_err(|e| anyhow!("{}: {e:#}", self.path.display()))?,
+        );
+        storeys.push((position[1], nav.clone()));
+        Ok(nav)
+    }
 }
 
 impl World {
@@ -27,6 +67,7 @@ impl World {
     pub fn render_view(&self, pose: &Pose, intr: &Intrinsics, max_depth: f64) -> Result<View> {
         match self {
             World::House(h) => Ok(sim::render_view(&h.scene, pose, intr, max_depth)),
+            World::Mesh(m) => Ok(m.scene.render_view(pose, intr, max_depth)),
         }
     }
 
@@ -34,20 +75,56 @@ impl World {
     pub fn render_panorama(&self, rig: &Rig, agent_position: [f64; 3], agent_heading: f64) -> Result<Vec<View>> {
         match self {
             World::House(h) => Ok(sim::render_panorama(&h.scene, rig, agent_position, agent_heading)),
+            World::Mesh(_) => (0..rig.views)
+                .map(|v| self.render_view(&rig.pose(agent_position, agent_heading, v), &rig.intrinsics, rig.max_depth))
+                .collect(),
         }
     }
 
-    /// Where the agent can stand, when the world knows.
-    pub fn nav(&self) -> Option<&NavMap> {
+    /// Candidate waypoints around an agent pose (the CWP-style rule of [`sim::candidates`]
+    /// on the world's nav grid at the agent's storey).
+    pub fn candidates(&self, position: [f64; 3], heading: f64, min: f64, max: f64) -> Result<Vec<Candidate>> {
         match self {
-            World::House(h) => Some(&h.nav),
+            World::House(h) => Ok(candidates(&h.nav, position, heading, min, max)),
+            World::Mesh(m) => Ok(candidates(&*m.nav_at(position)?, position, heading, min, max)),
         }
     }
 
-    /// Candidate waypoints around an agent pose (the CWP-style rule of [`sim::candidates`]);
-    /// none where the world has no navigability.
-    pub fn candidates(&self, position: [f64; 3], heading: f64, min: f64, max: f64) -> Vec<Candidate> {
-        self.nav().map(|nav| candidates(nav, position, heading, min, max)).unwrap_or_default()
+    /// Shortest walkable distance between two floor points, if they are joined.
+    pub fn geodesic_distance(&self, from: [f64; 3], to: [f64; 3]) -> Result<Option<f64>> {
+        let length = |nav: &NavMap| {
+            nav.shortest_path((from[0], from[2]), (to[0], to[2])).map(|p| sim::navmap::polyline_length(&p))
+        };
+        match self {
+            World::House(h) => Ok(length(&h.nav)),
+            World::Mesh(m) => Ok(length(&*m.nav_at(from)?)),
+        }
+    }
+}
+
+/// The settings that decide what a world renders and where its agent can walk, for the
+/// config hashes of the stages that observe it (a simulator pipeline's hash does not move
+/// when an unused `[world]` key does).
+pub fn world_config(cfg: &PipelineConfig) -> serde_json::Value {
+    match cfg.world.kind {
+        WorldKind::Simulator => serde_json::json!({ "simulator": cfg.simulator }),
+        WorldKind::Mesh => {
+            serde_json::json!({ "world": cfg.world, "candidates": [cfg.simulator.candidate_min, cfg.simulator.candidate_max] })
+        }
+    }
+}
+
+/// The file of a mesh scene: `scenes_dir/<scene id>`.
+pub fn scene_file(cfg: &PipelineConfig, scene_id: &str) -> PathBuf {
+    cfg.world.scenes_dir.join(scene_id)
+}
+
+/// The up axis a mesh scene is read with.
+pub fn up_axis(cfg: &PipelineConfig, scene_id: &str) -> UpAxis {
+    match cfg.world.up_axis {
+        UpAxisChoice::Auto => UpAxis::default_for_scene_id(scene_id),
+        UpAxisChoice::Y => UpAxis::Y,
+        UpAxisChoice::Z => UpAxis::Z,
     }
 }
 
@@ -73,12 +150,42 @@ impl<'a> Worlds<'a> {
 }
 
 fn build(cfg: &PipelineConfig, scene_id: &str) -> Result<World> {
-    let k = simulator::scene_index(cfg, scene_id).ok_or_else(|| {
-        anyhow!(
-            "scene '{scene_id}' is not one of this pipeline's simulator scenes (simulator.seed = {}, scenes = {})",
-            cfg.simulator.seed,
-            cfg.simulator.scenes
-        )
-    })?;
-    Ok(World::House(Box::new(simulator::scene_house(cfg, k))))
+    match cfg.world.kind {
+        WorldKind::Simulator => {
+            let k = simulator::scene_index(cfg, scene_id).ok_or_else(|| {
+                anyhow!(
+                    "scene '{scene_id}' is not one of this pipeline's simulator scenes (simulator.seed = {}, scenes = {})",
+                    cfg.simulator.seed,
+                    cfg.simulator.scenes
+                )
+            })?;
+            Ok(World::House(Box::new(simulator::scene_house(cfg, k))))
+        }
+        WorldKind::Mesh => {
+            let path = scene_file(cfg, scene_id);
+            if !path.is_file() {
+                bail!("scene '{scene_id}': no scene file at {} (world.scenes_dir + scene id)", path.display());
+            }
+            let scene = load_mesh(&path, up_axis(cfg, scene_id))?;
+            let w = &cfg.world;
+            let nav_params = NavParams {
+                cell: w.nav_cell,
+                agent_height: w.agent_height,
+                agent_radius: w.agent_radius,
+                max_slope_deg: w.max_slope_deg,
+                step_height: w.step_height,
+            };
+            Ok(World::Mesh(MeshWorld {
+                scene_id: scene_id.to_string(),
+                path,
+                scene,
+                nav_params,
+                storeys: Mutex::new(Vec::new()),
+            }))
+        }
+    }
+}
+
+fn load_mesh(path: &Path, up_axis: UpAxis) -> Result<MeshScene> {
+    MeshScene::load(path, &MeshOptions { up_axis })
 }
