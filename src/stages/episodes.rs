@@ -151,6 +151,17 @@ impl Stage for EpisodesStage {
     fn output(&self) -> &'static str {
         "episodes"
     }
+    fn preflight(&self, cfg: &PipelineConfig) -> Result<()> {
+        if cfg.world.kind == WorldKind::Mesh {
+            crate::world::preflight(cfg)?;
+            if !cfg.vlnce.path.is_file() {
+                for split in &cfg.vlnce.splits {
+                    vlnce::split_files(&cfg.vlnce.path, split).map_err(|e| anyhow::anyhow!("vlnce.path: {e:#}"))?;
+                }
+            }
+        }
+        Ok(())
+    }
     fn config(&self, cfg: &PipelineConfig) -> serde_json::Value {
         match cfg.world.kind {
             WorldKind::Simulator => serde_json::json!({ "simulator": cfg.simulator }),

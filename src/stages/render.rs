@@ -142,7 +142,7 @@ impl Stage for RenderStage {
         if cfg.render.device == DeviceChoice::Gpu {
             Splatter::select(DeviceChoice::Gpu, &GpuOptions::default())?;
         }
-        Ok(())
+        crate::world::preflight(cfg)
     }
     fn config(&self, cfg: &PipelineConfig) -> serde_json::Value {
         // Ground truth comes from the world: its scenes and camera are inputs too.

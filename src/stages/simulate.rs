@@ -28,6 +28,9 @@ impl Stage for SimulateStage {
     fn output(&self) -> &'static str {
         "trajectories"
     }
+    fn preflight(&self, cfg: &PipelineConfig) -> Result<()> {
+        crate::world::preflight(cfg)
+    }
     fn config(&self, cfg: &PipelineConfig) -> serde_json::Value {
         serde_json::json!({ "world": crate::world::world_config(cfg), "camera": cfg.camera })
     }

@@ -114,6 +114,17 @@ pub fn world_config(cfg: &PipelineConfig) -> serde_json::Value {
     }
 }
 
+/// The scenes folder of a mesh world is there (the episode files are checked by `episodes`).
+pub fn preflight(cfg: &PipelineConfig) -> Result<()> {
+    if cfg.world.kind == WorldKind::Mesh && !cfg.world.scenes_dir.is_dir() {
+        bail!(
+            "world.scenes_dir: {} is not a folder (habitat's data/scene_datasets: scene ids such as mp3d/<scan>/<scan>.glb are found under it)",
+            cfg.world.scenes_dir.display()
+        );
+    }
+    Ok(())
+}
+
 /// The file of a mesh scene: `scenes_dir/<scene id>`.
 pub fn scene_file(cfg: &PipelineConfig, scene_id: &str) -> PathBuf {
     cfg.world.scenes_dir.join(scene_id)
