@@ -64,3 +64,28 @@ fn shard_argument_is_checked() {
     assert!(unitedvln::pipeline::parse_shard("1").is_err());
     assert_eq!(unitedvln::pipeline::parse_shard("1/4").unwrap(), (1, 4));
 }
+
+#[test]
+fn every_shipped_pipeline_parses_and_names_its_world() {
+    use unitedvln::pipeline::WorldKind;
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/pipelines");
+    let mut kinds = Vec::new();
+    for name in ["default.toml", "r2r_ce.toml", "capture.toml"] {
+        let path = std::path::Path::new(dir).join(name);
+        let cfg = PipelineConfig::load(&path).unwrap_or_else(|e| panic!("{name}: {e:#}"));
+        kinds.push(cfg.world.kind);
+    }
+    assert_eq!(kinds, [WorldKind::Simulator, WorldKind::Mesh, WorldKind::Capture]);
+}
+
+#[test]
+fn world_settings_are_checked() {
+    let e = err(&format!("{}\n[capture]\nholdout_every = 1\n", common::TINY));
+    assert!(e.contains("capture.holdout_every"), "{e}");
+    let e = err(&format!("{}\n[capture]\nintrinsics = [1.0, 2.0]\n", common::TINY));
+    assert!(e.contains("capture.intrinsics"), "{e}");
+    let e = err(&format!("{}\n[world]\nkind = \"mesh\"\nmax_slope_deg = 95.0\n", common::TINY));
+    assert!(e.contains("world.max_slope_deg"), "{e}");
+    let e = err(&format!("{}\n[world]\nkind = \"habitat\"\n", common::TINY));
+    assert!(e.contains("habitat"), "{e}");
+}

@@ -165,3 +165,203 @@ fn an_episode_whose_scene_file_is_missing_is_an_error_naming_both_or_skipped_whe
     assert_eq!(part.stats.get("skipped_missing_scene"), Some(&1));
     assert_eq!(part.stats.get("episodes"), Some(&0));
 }
+
+fn write_png(path: &Path, w: u32, h: u32, colour: png::ColorType, depth: png::BitDepth, data: &[u8]) {
+    let file = std::fs::File::create(path).unwrap();
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), w, h);
+    enc.set_color(colour);
+    enc.set_depth(depth);
+    enc.write_header().unwrap().write_image_data(data).unwrap();
+}
+
+/// Frames of the tiny house at random standing poses (random heading, a little pitch),
+/// rendered by the simulator at 24×20 with its depth in millimetres.
+fn simulator_frames() -> Vec<(unitedvln::geometry::Pose, unitedvln::geometry::Intrinsics, unitedvln::sim::View)> {
+    use nalgebra::{Rotation3, Vector3};
+    use rand::{Rng, SeedableRng};
+    let cfg = PipelineConfig::parse(common::TINY, "tiny").unwrap();
+    let house = scene_house(&cfg, 0);
+    let cells = house.nav.navigable_cells();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let intr = unitedvln::geometry::Intrinsics { fx: 14.0, fy: 14.0, cx: 12.0, cy: 10.0, width: 24, height: 20 };
+    (0..7)
+        .map(|_| {
+            let (i, j) = cells[rng.random_range(0..cells.len())];
+            let (x, z) = house.nav.centre(i, j);
+            let base = unitedvln::geometry::Pose::from_heading(Vector3::new(x, 1.3, z), rng.random_range(0.0..6.28));
+            let pitch = Rotation3::from_axis_angle(&Vector3::x_axis(), rng.random_range(-0.2..0.2));
+            let pose = unitedvln::geometry::Pose::new(base.rotation * pitch, base.translation);
+            let mut view = unitedvln::sim::render_view(&house.scene, &pose, &intr, cfg.camera.max_depth);
+            // What a 16-bit millimetre depth PNG can hold.
+            for d in &mut view.depth {
+                *d = ((*d as f64 * 1000.0).round() / 1000.0) as f32;
+            }
+            (pose, intr, view)
+        })
+        .collect()
+}
+
+fn depth_mm(view: &unitedvln::sim::View) -> Vec<u8> {
+    view.depth.iter().flat_map(|&d| ((d as f64 * 1000.0).round() as u16).to_be_bytes()).collect()
+}
+
+fn row_major(pose: &unitedvln::geometry::Pose) -> Vec<f64> {
+    let m = pose.matrix();
+    (0..4).flat_map(|r| (0..4).map(move |c| m[(r, c)])).collect()
+}
+
+fn write_seven_scenes(
+    dir: &Path,
+    frames: &[(unitedvln::geometry::Pose, unitedvln::geometry::Intrinsics, unitedvln::sim::View)],
+) {
+    std::fs::create_dir_all(dir).unwrap();
+    let i = frames[0].1;
+    std::fs::write(dir.join("camera-intrinsics.txt"), format!("{} 0 {}\n0 {} {}\n0 0 1\n", i.fx, i.cx, i.fy, i.cy))
+        .unwrap();
+    for (k, (pose, intr, view)) in frames.iter().enumerate() {
+        let (w, h) = (intr.width, intr.height);
+        write_png(
+            &dir.join(format!("frame-{k:06}.color.png")),
+            w,
+            h,
+            png::ColorType::Rgb,
+            png::BitDepth::Eight,
+            &view.rgb,
+        );
+        write_png(
+            &dir.join(format!("frame-{k:06}.depth.png")),
+            w,
+            h,
+            png::ColorType::Grayscale,
+            png::BitDepth::Sixteen,
+            &depth_mm(view),
+        );
+        let m = row_major(pose);
+        let text: String = m.chunks(4).map(|r| format!("{} {} {} {}\n", r[0], r[1], r[2], r[3])).collect();
+        std::fs::write(dir.join(format!("frame-{k:06}.pose.txt")), text).unwrap();
+    }
+}
+
+fn write_transforms(
+    dir: &Path,
+    frames: &[(unitedvln::geometry::Pose, unitedvln::geometry::Intrinsics, unitedvln::sim::View)],
+) {
+    std::fs::create_dir_all(dir.join("images")).unwrap();
+    let i = frames[0].1;
+    let mut list = Vec::new();
+    for (k, (pose, intr, view)) in frames.iter().enumerate() {
+        let (w, h) = (intr.width, intr.height);
+        write_png(
+            &dir.join(format!("images/frame_{k:05}.png")),
+            w,
+            h,
+            png::ColorType::Rgb,
+            png::BitDepth::Eight,
+            &view.rgb,
+        );
+        write_png(
+            &dir.join(format!("images/depth_{k:05}.png")),
+            w,
+            h,
+            png::ColorType::Grayscale,
+            png::BitDepth::Sixteen,
+            &depth_mm(view),
+        );
+        // OpenCV camera axes to nerfstudio's OpenGL ones: flip camera y and z.
+        let mut m = row_major(pose);
+        for r in 0..3 {
+            m[r * 4 + 1] = -m[r * 4 + 1];
+            m[r * 4 + 2] = -m[r * 4 + 2];
+        }
+        list.push(serde_json::json!({
+            "file_path": format!("images/frame_{k:05}.png"),
+            "depth_file_path": format!("images/depth_{k:05}.png"),
+            "transform_matrix": m.chunks(4).map(|r| r.to_vec()).collect::<Vec<_>>(),
+        }));
+    }
+    let doc = serde_json::json!({"fl_x": i.fx, "fl_y": i.fy, "cx": i.cx, "cy": i.cy, "w": i.width, "h": i.height, "frames": list});
+    std::fs::write(dir.join("transforms.json"), serde_json::to_string_pretty(&doc).unwrap()).unwrap();
+}
+
+fn capture_toml(path: &Path) -> String {
+    let stages = r#""episodes", "simulate", "project", "stq", "gaussians", "render", "quality""#;
+    format!(
+        "{}\n[world]\nkind = \"capture\"\n\n[capture]\npath = \"{}\"\nholdout_every = 3\n",
+        simulator_toml(stages),
+        path.display()
+    )
+}
+
+/// The point cloud of a run, by step: (xyz, rgb) in stored order.
+fn point_cloud(root: &Path) -> Vec<(u32, [f32; 3], [u8; 3])> {
+    use arrow::array::{Float32Array, UInt32Array, UInt8Array};
+    let path = part_path(root, "point_cloud", 0, 1);
+    let mut out = Vec::new();
+    for b in read_part(&path, spec("point_cloud").unwrap()).unwrap() {
+        let f = |n: &str| b.column_by_name(n).unwrap().as_any().downcast_ref::<Float32Array>().unwrap().clone();
+        let u = |n: &str| b.column_by_name(n).unwrap().as_any().downcast_ref::<UInt8Array>().unwrap().clone();
+        let steps = b.column_by_name("step").unwrap().as_any().downcast_ref::<UInt32Array>().unwrap().clone();
+        let (x, y, z, r, g, bl) = (f("x"), f("y"), f("z"), u("r"), u("g"), u("b"));
+        for k in 0..b.num_rows() {
+            out.push((steps.value(k), [x.value(k), y.value(k), z.value(k)], [r.value(k), g.value(k), bl.value(k)]));
+        }
+    }
+    out
+}
+
+#[test]
+fn a_capture_as_seven_scenes_and_as_transforms_json_gives_the_frames_point_cloud_and_holdout_quality() {
+    let dir = tempfile::tempdir().unwrap();
+    let frames = simulator_frames();
+    write_seven_scenes(&dir.path().join("seven"), &frames);
+    write_transforms(&dir.path().join("nerfstudio"), &frames);
+    let max_depth = PipelineConfig::parse(common::TINY, "tiny").unwrap().camera.max_depth;
+
+    // Projecting the frames that are steps (holdout_every = 3 holds out frames 2 and 5).
+    let steps: Vec<usize> = (0..frames.len()).filter(|k| k % 3 != 2).collect();
+    let mut expected = Vec::new();
+    for (step, &k) in steps.iter().enumerate() {
+        let (pose, intr, view) = &frames[k];
+        let row = unitedvln::dataset::trajectories::ViewRow {
+            episode_id: String::new(),
+            step: step as u32,
+            view: 0,
+            pose: *pose,
+            intrinsics: *intr,
+            rgb: view.rgb.clone(),
+            depth: view.depth.clone(),
+        };
+        let (pts, _) = unitedvln::stages::project::project_view(&row, max_depth);
+        expected.extend(pts.xyz.iter().zip(&pts.rgb).map(|(p, c)| (step as u32, *p, *c)));
+    }
+    assert!(expected.len() > 1000);
+
+    for layout in ["seven", "nerfstudio"] {
+        let root = dir.path().join(format!("out-{layout}"));
+        let p = common::write_pipeline(dir.path(), &format!("{layout}.toml"), &capture_toml(&dir.path().join(layout)));
+        common::ok(&common::unitedvln(&["run", p.to_str().unwrap(), "--out", root.to_str().unwrap()]));
+        let got = point_cloud(&root);
+        assert_eq!(got.len(), expected.len(), "{layout}: points");
+        for (a, b) in got.iter().zip(&expected) {
+            assert_eq!((a.0, a.2), (b.0, b.2), "{layout}: step and colour");
+            for i in 0..3 {
+                assert!((a.1[i] - b.1[i]).abs() < 2e-5, "{layout}: {:?} vs {:?}", a.1, b.1);
+            }
+        }
+        // Quality rows for the held-out frames, against their own photos.
+        let q = read_part(&part_path(&root, "quality", 0, 1), spec("quality").unwrap()).unwrap();
+        let kinds: Vec<String> = q
+            .iter()
+            .flat_map(|b| {
+                let k = b.column_by_name("kind").unwrap().as_any().downcast_ref::<StringArray>().unwrap().clone();
+                (0..b.num_rows()).map(move |r| k.value(r).to_string()).collect::<Vec<_>>()
+            })
+            .collect();
+        assert_eq!(kinds, vec!["holdout", "holdout"], "{layout}: one quality row per held-out frame");
+        let r = read_part(&part_path(&root, "renders", 0, 1), spec("renders").unwrap()).unwrap();
+        let gt =
+            r[0].column_by_name("gt_rgb").unwrap().as_any().downcast_ref::<arrow::array::ListArray>().unwrap().value(0);
+        let gt = gt.as_any().downcast_ref::<arrow::array::UInt8Array>().unwrap().values().to_vec();
+        assert_eq!(gt, frames[2].2.rgb, "{layout}: ground truth is the held-out photo");
+    }
+}

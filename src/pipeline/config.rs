@@ -52,6 +52,8 @@ pub struct PipelineConfig {
     #[serde(default)]
     pub vlnce: VlnceConfig,
     #[serde(default)]
+    pub capture: CaptureConfig,
+    #[serde(default)]
     pub project: ProjectConfig,
     #[serde(default)]
     pub stq: crate::stq::StqParams,
@@ -146,6 +148,38 @@ pub enum WorldKind {
     /// Triangle-mesh scenes (GLB, PLY, OBJ) under `world.scenes_dir`, with VLN-CE episode
     /// files (`[vlnce]`).
     Mesh,
+    /// A posed RGB-D capture (`[capture]`): one episode whose steps are its frames.
+    Capture,
+}
+
+/// A posed RGB-D capture: nerfstudio `transforms.json` or a 7-Scenes / BundleFusion folder.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CaptureConfig {
+    /// `transforms.json`, a folder holding one, or a folder of `frame-*.pose.txt` files.
+    pub path: PathBuf,
+    /// Hold out frames N−1, 2N−1, … (0-based): not projected, rendered as targets with their
+    /// own photos as ground truth. 0 holds out none.
+    pub holdout_every: i64,
+    /// Metres per raw depth unit; 0 = the file's `depth_unit_scale_factor`, else millimetres.
+    pub depth_scale: f64,
+    /// A raw depth value that means no measurement besides 0 (7-Scenes: 65535); -1 = none.
+    pub invalid_depth: i64,
+    /// fx, fy, cx, cy, width, height for layouts without intrinsics (7-Scenes: 585, 585,
+    /// 320, 240, 640, 480); empty = from the files.
+    pub intrinsics: Vec<f64>,
+}
+
+impl Default for CaptureConfig {
+    fn default() -> Self {
+        CaptureConfig {
+            path: PathBuf::from("capture"),
+            holdout_every: 0,
+            depth_scale: 0.0,
+            invalid_depth: 65535,
+            intrinsics: Vec::new(),
+        }
+    }
 }
 
 /// The frame of a mesh file.
@@ -335,6 +369,21 @@ impl PipelineConfig {
         }
         if w.kind == WorldKind::Mesh && self.vlnce.splits.is_empty() {
             bail!("vlnce.splits is empty: name at least one split (train, val_seen, val_unseen, ...)");
+        }
+        let c = &self.capture;
+        if c.holdout_every < 0 || c.holdout_every == 1 {
+            bail!("capture.holdout_every must be 0 (none) or at least 2 (got {})", c.holdout_every);
+        }
+        if !(c.depth_scale.is_finite() && c.depth_scale >= 0.0) {
+            bail!("capture.depth_scale must be 0 (from the file) or positive metres per unit (got {})", c.depth_scale);
+        }
+        if !(-1..=65535).contains(&c.invalid_depth) {
+            bail!("capture.invalid_depth must be -1 (none) or a 16-bit value (got {})", c.invalid_depth);
+        }
+        if !(c.intrinsics.is_empty()
+            || c.intrinsics.len() == 6 && c.intrinsics.iter().all(|v| v.is_finite() && *v > 0.0))
+        {
+            bail!("capture.intrinsics must be empty or six positive numbers fx, fy, cx, cy, width, height");
         }
         if self.vlnce.limit < 0 {
             bail!("vlnce.limit must be 0 (all) or positive (got {})", self.vlnce.limit);

@@ -134,6 +134,40 @@ fn vlnce_episodes(cfg: &PipelineConfig) -> Result<(Vec<EpisodeRecord>, u64)> {
     Ok((out, missing))
 }
 
+/// A capture is one episode whose steps are its frames (held-out frames excluded); the
+/// agent is where each camera is.
+fn capture_episode(cfg: &PipelineConfig) -> Result<Vec<EpisodeRecord>> {
+    let c = crate::world::open_capture(cfg)?;
+    let id = crate::world::capture_episode_id(&c.index);
+    let steps = c.step_frames();
+    if steps.is_empty() {
+        bail!("capture.path: every frame is held out (capture.holdout_every = {})", cfg.capture.holdout_every);
+    }
+    let path: Vec<[f64; 3]> = steps
+        .iter()
+        .map(|&k| {
+            let t = c.index.frames[k].pose.translation;
+            [t.x, t.y, t.z]
+        })
+        .collect();
+    let length: f64 = path.windows(2).map(|w| ((0..3).map(|a| (w[1][a] - w[0][a]).powi(2)).sum::<f64>()).sqrt()).sum();
+    Ok(vec![EpisodeRecord {
+        episode_id: id.clone(),
+        scene_id: id,
+        split: "capture".into(),
+        instruction: String::new(),
+        start_heading: crate::world::camera_heading(&c.index.frames[steps[0]].pose),
+        goal_position: *path.last().expect("a step"),
+        goal_radius: cfg.simulator.goal_radius,
+        geodesic_distance: length,
+        reference_path: path,
+        language: "en-US".into(),
+        trajectory_id: None,
+        instruction_id: None,
+        source_file: c.index.frames.first().and_then(|f| f.rgb_path.parent()).map(file_name),
+    }])
+}
+
 /// A file's name as recorded in the dataset (not the machine's path to it).
 fn file_name(path: &Path) -> String {
     path.file_name().map_or_else(|| path.display().to_string(), |n| n.to_string_lossy().into_owned())
@@ -166,6 +200,7 @@ impl Stage for EpisodesStage {
         match cfg.world.kind {
             WorldKind::Simulator => serde_json::json!({ "simulator": cfg.simulator }),
             WorldKind::Mesh => serde_json::json!({ "world": cfg.world, "vlnce": cfg.vlnce }),
+            WorldKind::Capture => serde_json::json!({ "capture": cfg.capture }),
         }
     }
 
@@ -174,6 +209,7 @@ impl Stage for EpisodesStage {
         let (all, missing) = match cfg.world.kind {
             WorldKind::Simulator => (simulator_episodes(cfg)?, 0),
             WorldKind::Mesh => vlnce_episodes(cfg)?,
+            WorldKind::Capture => (capture_episode(cfg)?, 0),
         };
         let mut mine: Vec<EpisodeRecord> =
             all.into_iter().filter(|e| shard_of(&e.episode_id, ctx.shards) == ctx.shard).collect();

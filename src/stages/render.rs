@@ -23,7 +23,7 @@ use crate::pipeline::{PipelineConfig, ShardContext, ShardOutput, Stage, StageNam
 use crate::progress::Progress;
 use crate::render::splat::gpu::GpuOptions;
 use crate::render::splat::{DeviceChoice, SplatCamera, SplatImage, SplatSettings, Splatter};
-use crate::world::Worlds;
+use crate::world::{CaptureWorld, World, Worlds};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -79,6 +79,9 @@ pub struct Target {
     /// (view index, pose) of each view.
     pub views: Vec<(u32, Pose)>,
     pub nearest_visited: f64,
+    /// A held-out frame of a capture: its own camera and its recording as ground truth
+    /// (other targets use the step's camera and the world's render).
+    pub recorded: Option<(Intrinsics, crate::sim::View)>,
 }
 
 fn floor_distance(a: [f64; 3], b: [f64; 3]) -> f64 {
@@ -101,7 +104,13 @@ pub fn targets(cfg: &PipelineConfig, ctx: &StepContext, visited: &[[f64; 3]]) ->
                 vec![(0, rig.pose(c.position, rng.random_range(0.0..std::f64::consts::TAU), 0))]
             }
         };
-        out.push(Target { kind: "candidate", candidate: k as u32, views, nearest_visited: nearest(c.position) });
+        out.push(Target {
+            kind: "candidate",
+            candidate: k as u32,
+            views,
+            nearest_visited: nearest(c.position),
+            recorded: None,
+        });
     }
     if r.random_targets > 0 {
         // Seeded by the step's identity so shards and reruns agree.
@@ -120,10 +129,35 @@ pub fn targets(cfg: &PipelineConfig, ctx: &StepContext, visited: &[[f64; 3]]) ->
                 TargetViews::Panorama => (0..rig.views).map(|v| (v, rig.pose(c.position, heading, v))).collect(),
                 TargetViews::Facing | TargetViews::RandomHeading => vec![(0, rig.pose(c.position, heading, 0))],
             };
-            out.push(Target { kind: "random", candidate: k as u32, views, nearest_visited: nearest(c.position) });
+            out.push(Target {
+                kind: "random",
+                candidate: k as u32,
+                views,
+                nearest_visited: nearest(c.position),
+                recorded: None,
+            });
         }
     }
     out
+}
+
+/// The held-out frames of a capture as targets (kind `holdout`, `candidate` = frame index).
+fn holdout_targets(c: &CaptureWorld, visited: &[[f64; 3]]) -> Result<Vec<Target>> {
+    c.held_out_frames()
+        .into_iter()
+        .map(|k| {
+            let frame = c.index.load_frame(k)?;
+            let t = frame.pose.translation;
+            let nearest = visited.iter().map(|&v| floor_distance([t.x, t.y, t.z], v)).fold(f64::INFINITY, f64::min);
+            Ok(Target {
+                kind: "holdout",
+                candidate: k as u32,
+                views: vec![(0, frame.pose)],
+                nearest_visited: nearest,
+                recorded: Some((frame.intrinsics, crate::sim::View { rgb: frame.rgb, depth: frame.depth })),
+            })
+        })
+        .collect()
 }
 
 impl Stage for RenderStage {
@@ -178,24 +212,40 @@ impl Stage for RenderStage {
                 contexts.range((id.to_string(), 0)..=(id.to_string(), step)).map(|(_, s)| s.agent_position).collect();
             let intr = sc.views[0].2;
             let mut rows = RowBuilder::default();
-            let targets = targets(cfg, sc, &visited);
+            let mut targets = targets(cfg, sc, &visited);
+            if let World::Capture(c) = world {
+                // Held-out frames are rendered once, from everything the capture observed.
+                let last =
+                    contexts.range((id.to_string(), 0)..=(id.to_string(), u32::MAX)).next_back().map(|(k, _)| k.1);
+                if last == Some(step) {
+                    targets.extend(holdout_targets(c, &visited)?);
+                }
+            }
             // All views of the step in one batch (one GPU submission).
-            let cams: Vec<SplatCamera> =
-                targets.iter().flat_map(|t| t.views.iter().map(|(_, p)| SplatCamera::from_pose(p, &intr))).collect();
+            let cams: Vec<SplatCamera> = targets
+                .iter()
+                .flat_map(|t| {
+                    let cam_intr = t.recorded.as_ref().map_or(intr, |r| r.0);
+                    t.views.iter().map(move |(_, p)| SplatCamera::from_pose(p, &cam_intr))
+                })
+                .collect();
             let started = Instant::now();
             let mut images = splatter.render_views(&g, &cams, &settings)?.into_iter();
             let ms = started.elapsed().as_secs_f64() * 1e3 / cams.len().max(1) as f64;
             for (t, target) in targets.iter().enumerate() {
                 for (view, pose) in &target.views {
                     let img = images.next().expect("one image per camera");
-                    let gt = world.render_view(pose, &intr, cfg.camera.max_depth)?;
+                    let (view_intr, gt) = match &target.recorded {
+                        Some((i, v)) => (*i, v.clone()),
+                        None => (intr, world.render_view(pose, &intr, cfg.camera.max_depth)?),
+                    };
                     rows.push(
                         sc,
                         t as u32,
                         target,
                         *view,
                         pose,
-                        &intr,
+                        &view_intr,
                         &img,
                         gt,
                         g.len() as u32,

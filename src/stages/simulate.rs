@@ -11,10 +11,11 @@ use crate::dataset::arrays::{fixed_size_list, item_type, list, spec_type, struct
 use crate::dataset::episodes::{read_episodes, EpisodeRow};
 use crate::dataset::{self, PartWriter};
 use crate::geometry::view_heading;
+use crate::geometry::{Intrinsics, Pose};
 use crate::pipeline::{PipelineConfig, ShardContext, ShardOutput, Stage, StageName};
 use crate::progress::Progress;
 use crate::sim::{self, episode::step_headings, Candidate};
-use crate::world::Worlds;
+use crate::world::{World, Worlds};
 
 pub struct SimulateStage;
 
@@ -49,11 +50,38 @@ impl Stage for SimulateStage {
             let world = worlds
                 .get(&ep.scene_id)
                 .map_err(|e| anyhow!("{}: row {row} (episode {}): {e:#}", input.display(), ep.episode_id))?;
+            if let World::Capture(c) = world {
+                // A capture's steps are its recorded frames, one view each.
+                for (step, k) in c.step_frames().into_iter().enumerate() {
+                    let frame = c.index.load_frame(k)?;
+                    let t = frame.pose.translation;
+                    let heading = crate::world::camera_heading(&frame.pose);
+                    let view = RecordedView {
+                        pose: frame.pose,
+                        intrinsics: frame.intrinsics,
+                        view_heading: heading,
+                        rgb: &frame.rgb,
+                        depth: &frame.depth,
+                    };
+                    let batch = step_batch(writer.schema(), ep, step as u32, ([t.x, t.y, t.z], heading), &[view], &[])?;
+                    writer.write(&batch)?;
+                    writer.flush()?;
+                    progress.inc(1);
+                }
+                continue;
+            }
             let headings = step_headings(ep.start_heading, &ep.reference_path);
             for (step, (&pos, &heading)) in ep.reference_path.iter().zip(&headings).enumerate() {
                 let views = world.render_panorama(&rig, pos, heading)?;
                 let cands = world.candidates(pos, heading, cfg.simulator.candidate_min, cfg.simulator.candidate_max)?;
-                let batch = step_batch(writer.schema(), cfg, ep, step as u32, pos, heading, &views, &cands)?;
+                let batch = step_batch(
+                    writer.schema(),
+                    ep,
+                    step as u32,
+                    (pos, heading),
+                    &rig_views(cfg, pos, heading, &views),
+                    &cands,
+                )?;
                 writer.write(&batch)?;
                 writer.flush()?;
                 progress.inc(1);
@@ -66,24 +94,47 @@ impl Stage for SimulateStage {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
+/// One recorded view of a step.
+struct RecordedView<'a> {
+    pose: Pose,
+    intrinsics: Intrinsics,
+    view_heading: f64,
+    rgb: &'a [u8],
+    depth: &'a [f32],
+}
+
+/// The rig's views at an agent pose.
+fn rig_views<'a>(cfg: &PipelineConfig, pos: [f64; 3], heading: f64, views: &'a [sim::View]) -> Vec<RecordedView<'a>> {
+    let rig = cfg.rig();
+    views
+        .iter()
+        .enumerate()
+        .map(|(v, view)| RecordedView {
+            pose: rig.pose(pos, heading, v as u32),
+            intrinsics: rig.intrinsics,
+            view_heading: view_heading(heading, v as u32, rig.views),
+            rgb: &view.rgb,
+            depth: &view.depth,
+        })
+        .collect()
+}
+
 fn step_batch(
     schema: arrow::datatypes::SchemaRef,
-    cfg: &PipelineConfig,
     ep: &EpisodeRow,
     step: u32,
-    pos: [f64; 3],
-    heading: f64,
-    views: &[sim::View],
+    (pos, heading): ([f64; 3], f64),
+    views: &[RecordedView],
     cands: &[Candidate],
 ) -> Result<RecordBatch> {
     let spec = dataset::spec("trajectories")?;
-    let rig = cfg.rig();
-    let intr = rig.intrinsics;
     let n = views.len();
-    let f32s = |v: f32| -> ArrayRef { Arc::new(Float32Array::from(vec![v; n])) };
-    let u32s = |v: u32| -> ArrayRef { Arc::new(UInt32Array::from(vec![v; n])) };
-    let c2w: Vec<f32> = (0..n as u32).flat_map(|v| rig.pose(pos, heading, v).to_row_major()).collect();
+    let f32s = |f: &dyn Fn(&RecordedView) -> f64| -> ArrayRef {
+        Arc::new(Float32Array::from_iter_values(views.iter().map(|v| f(v) as f32)))
+    };
+    let u32s =
+        |f: &dyn Fn(&RecordedView) -> u32| -> ArrayRef { Arc::new(UInt32Array::from_iter_values(views.iter().map(f))) };
+    let c2w: Vec<f32> = views.iter().flat_map(|v| v.pose.to_row_major()).collect();
     let agent: Vec<f32> = (0..n).flat_map(|_| pos.map(|x| x as f32)).collect();
     let rgb: Vec<u8> = views.iter().flat_map(|v| v.rgb.iter().copied()).collect();
     let depth: Vec<f32> = views.iter().flat_map(|v| v.depth.iter().copied()).collect();
@@ -104,33 +155,30 @@ fn step_batch(
             fixed_size_list(position_type, Arc::new(Float32Array::from(cpos)))?,
         ],
     )?;
+    let pixels: Vec<usize> = views.iter().map(|v| (v.intrinsics.width * v.intrinsics.height) as usize).collect();
     let columns: Vec<ArrayRef> = vec![
         Arc::new(StringArray::from(vec![ep.episode_id.as_str(); n])),
         Arc::new(StringArray::from(vec![ep.scene_id.as_str(); n])),
         Arc::new(StringArray::from(vec![ep.split.as_str(); n])),
-        u32s(step),
+        Arc::new(UInt32Array::from(vec![step; n])),
         Arc::new(UInt32Array::from_iter_values(0..n as u32)),
         fixed_size_list(spec_type(spec, "c2w"), Arc::new(Float32Array::from(c2w)))?,
         fixed_size_list(spec_type(spec, "agent_position"), Arc::new(Float32Array::from(agent)))?,
-        f32s(heading as f32),
-        Arc::new(Float32Array::from_iter_values((0..n as u32).map(|v| view_heading(heading, v, rig.views) as f32))),
-        f32s(intr.fx as f32),
-        f32s(intr.fy as f32),
-        f32s(intr.cx as f32),
-        f32s(intr.cy as f32),
-        u32s(intr.width),
-        u32s(intr.height),
-        f32s(cfg.camera.hfov_deg as f32),
+        Arc::new(Float32Array::from(vec![heading as f32; n])),
+        f32s(&|v| v.view_heading),
+        f32s(&|v| v.intrinsics.fx),
+        f32s(&|v| v.intrinsics.fy),
+        f32s(&|v| v.intrinsics.cx),
+        f32s(&|v| v.intrinsics.cy),
+        u32s(&|v| v.intrinsics.width),
+        u32s(&|v| v.intrinsics.height),
+        f32s(&|v| v.intrinsics.hfov_deg()),
         list(
             spec_type(spec, "rgb"),
-            &vec![(intr.width * intr.height * 3) as usize; n],
+            &pixels.iter().map(|p| 3 * p).collect::<Vec<_>>(),
             Arc::new(UInt8Array::from(rgb)),
         )?,
-        list(
-            spec_type(spec, "depth"),
-            &vec![(intr.width * intr.height) as usize; n],
-            Arc::new(Float32Array::from(depth)),
-        )?,
+        list(spec_type(spec, "depth"), &pixels, Arc::new(Float32Array::from(depth)))?,
         list(cand_type, &vec![cands.len(); n], cand_values)?,
     ];
     let batch = RecordBatch::try_new(schema, columns)?;

@@ -31,6 +31,62 @@ pub enum World {
     House(Box<House>),
     /// A triangle-mesh scene; its nav grids are cast per storey on first use.
     Mesh(MeshWorld),
+    /// A posed RGB-D capture: recorded frames only, no new poses, no navigability.
+    Capture(CaptureWorld),
+}
+
+pub struct CaptureWorld {
+    pub index: capture::CaptureIndex,
+    pub holdout_every: usize,
+}
+
+impl CaptureWorld {
+    /// Frame `k` is held out: frames N−1, 2N−1, … of every N.
+    pub fn is_held_out(&self, k: usize) -> bool {
+        self.holdout_every > 0 && k % self.holdout_every == self.holdout_every - 1
+    }
+
+    /// The frames that are steps of the capture's episode, in order.
+    pub fn step_frames(&self) -> Vec<usize> {
+        (0..self.index.frames.len()).filter(|&k| !self.is_held_out(k)).collect()
+    }
+
+    pub fn held_out_frames(&self) -> Vec<usize> {
+        (0..self.index.frames.len()).filter(|&k| self.is_held_out(k)).collect()
+    }
+}
+
+/// The episode and scene id of a capture: its id with `/` (7-Scenes' `chess/seq-01`) as `-`.
+pub fn capture_episode_id(index: &capture::CaptureIndex) -> String {
+    index.id.replace(['/', '\\'], "-")
+}
+
+/// Habitat heading of a camera's forward axis projected on the floor (0 looks along −Z).
+pub fn camera_heading(pose: &Pose) -> f64 {
+    let f = pose.rotation * nalgebra::Vector3::z();
+    crate::geometry::heading_of(f.x, f.z)
+}
+
+/// Opens the pipeline's capture.
+pub fn open_capture(cfg: &PipelineConfig) -> Result<CaptureWorld> {
+    let c = &cfg.capture;
+    let options = capture::CaptureOptions {
+        depth_scale: (c.depth_scale > 0.0).then_some(c.depth_scale),
+        invalid_depth: (c.invalid_depth >= 0).then_some(c.invalid_depth as u16),
+        intrinsics: (c.intrinsics.len() == 6).then(|| Intrinsics {
+            fx: c.intrinsics[0],
+            fy: c.intrinsics[1],
+            cx: c.intrinsics[2],
+            cy: c.intrinsics[3],
+            width: c.intrinsics[4] as u32,
+            height: c.intrinsics[5] as u32,
+        }),
+    };
+    let index = capture::CaptureIndex::open(&c.path, &options).map_err(|e| anyhow!("capture.path: {e:#}"))?;
+    if index.frames.is_empty() {
+        bail!("capture.path: {} holds no frames with a finite pose", c.path.display());
+    }
+    Ok(CaptureWorld { index, holdout_every: c.holdout_every as usize })
 }
 
 pub struct MeshWorld {
@@ -68,6 +124,9 @@ impl World {
         match self {
             World::House(h) => Ok(sim::render_view(&h.scene, pose, intr, max_depth)),
             World::Mesh(m) => Ok(m.scene.render_view(pose, intr, max_depth)),
+            World::Capture(c) => {
+                bail!("capture {}: a capture holds recorded frames only and cannot render new poses", c.index.id)
+            }
         }
     }
 
@@ -75,7 +134,7 @@ impl World {
     pub fn render_panorama(&self, rig: &Rig, agent_position: [f64; 3], agent_heading: f64) -> Result<Vec<View>> {
         match self {
             World::House(h) => Ok(sim::render_panorama(&h.scene, rig, agent_position, agent_heading)),
-            World::Mesh(_) => (0..rig.views)
+            World::Mesh(_) | World::Capture(_) => (0..rig.views)
                 .map(|v| self.render_view(&rig.pose(agent_position, agent_heading, v), &rig.intrinsics, rig.max_depth))
                 .collect(),
         }
@@ -87,6 +146,7 @@ impl World {
         match self {
             World::House(h) => Ok(candidates(&h.nav, position, heading, min, max)),
             World::Mesh(m) => Ok(candidates(&*m.nav_at(position)?, position, heading, min, max)),
+            World::Capture(_) => Ok(Vec::new()),
         }
     }
 
@@ -98,6 +158,7 @@ impl World {
         match self {
             World::House(h) => Ok(length(&h.nav)),
             World::Mesh(m) => Ok(length(&*m.nav_at(from)?)),
+            World::Capture(_) => Ok(None),
         }
     }
 }
@@ -111,11 +172,19 @@ pub fn world_config(cfg: &PipelineConfig) -> serde_json::Value {
         WorldKind::Mesh => {
             serde_json::json!({ "world": cfg.world, "candidates": [cfg.simulator.candidate_min, cfg.simulator.candidate_max] })
         }
+        WorldKind::Capture => serde_json::json!({ "capture": cfg.capture }),
     }
 }
 
-/// The scenes folder of a mesh world is there (the episode files are checked by `episodes`).
+/// The capture, or the scenes folder of a mesh world, is there (episode files are checked
+/// by `episodes`).
 pub fn preflight(cfg: &PipelineConfig) -> Result<()> {
+    if cfg.world.kind == WorldKind::Capture && !cfg.capture.path.exists() {
+        bail!(
+            "capture.path: {} does not exist (a transforms.json, or a 7-Scenes / BundleFusion folder)",
+            cfg.capture.path.display()
+        );
+    }
     if cfg.world.kind == WorldKind::Mesh && !cfg.world.scenes_dir.is_dir() {
         bail!(
             "world.scenes_dir: {} is not a folder (habitat's data/scene_datasets: scene ids such as mp3d/<scan>/<scan>.glb are found under it)",
@@ -162,6 +231,17 @@ impl<'a> Worlds<'a> {
 
 fn build(cfg: &PipelineConfig, scene_id: &str) -> Result<World> {
     match cfg.world.kind {
+        WorldKind::Capture => {
+            let c = open_capture(cfg)?;
+            let id = capture_episode_id(&c.index);
+            if id != scene_id {
+                bail!(
+                    "scene '{scene_id}' is not this pipeline's capture ({id}, capture.path = {})",
+                    cfg.capture.path.display()
+                );
+            }
+            Ok(World::Capture(c))
+        }
         WorldKind::Simulator => {
             let k = simulator::scene_index(cfg, scene_id).ok_or_else(|| {
                 anyhow!(
