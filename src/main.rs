@@ -151,6 +151,17 @@ enum Command {
         #[command(subcommand)]
         action: SchemaAction,
     },
+    /// Write a simulator house of a pipeline as a mesh (GLB or PLY, shading baked into the colours) for habitat, Blender or MeshLab.
+    ExportScene {
+        /// Pipeline TOML file whose [simulator] section generates the house.
+        pipeline: PathBuf,
+        /// The scene id, e.g. simhouse-1-000 (the scene_id column of the episodes dataset).
+        #[arg(long)]
+        scene: String,
+        /// The file to write: FILE.glb or FILE.ply.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Row counts, schema, sizes and completeness of a dataset directory, a part file, or every dataset under a root.
     Inspect {
         /// An output root, a dataset directory or one Parquet file.
@@ -348,6 +359,20 @@ fn embed(
     Ok(())
 }
 
+fn export_scene(pipeline: &Path, scene: &str, out: &Path) -> Result<()> {
+    use unitedvln::stages::episodes::{scene_house, scene_index};
+    let cfg = PipelineConfig::load(pipeline)?;
+    let Some(k) = scene_index(&cfg, scene) else {
+        let first = unitedvln::sim::scene_id(cfg.simulator.seed, 0);
+        bail!("{}: no scene {scene} (its {} scenes are {first} and on)", pipeline.display(), cfg.simulator.scenes);
+    };
+    let house = scene_house(&cfg, k);
+    let options = unitedvln::world::mesh::export::ExportOptions::default();
+    unitedvln::world::mesh::export::export_scene(&house.scene, out, &options)?;
+    println!("{}: {scene} ({} objects)", out.display(), house.scene.objects.len());
+    Ok(())
+}
+
 /// glibc raises its mmap threshold each time a large buffer is freed (up to 32 MiB), after
 /// which batch-sized buffers come from the heap and stay resident when freed: memory then
 /// creeps up with the number of batches (episodes) though the live data does not. A fixed
@@ -407,6 +432,7 @@ fn main() -> ExitCode {
                 Ok(())
             })
         }
+        Command::ExportScene { pipeline, scene, out } => export_scene(pipeline, scene, out),
         Command::Inspect { path } => unitedvln::inspect::inspect(path).map(|r| print!("{r}")),
         Command::Verify { root, datasets } => {
             unitedvln::pipeline::integrity::verify(root, datasets).and_then(|(text, ok)| {
