@@ -498,3 +498,25 @@ fn det3(m: &[[f64; 4]; 4]) -> f64 {
     e(0, 0) * (e(1, 1) * e(2, 2) - e(1, 2) * e(2, 1)) - e(0, 1) * (e(1, 0) * e(2, 2) - e(1, 2) * e(2, 0))
         + e(0, 2) * (e(1, 0) * e(2, 1) - e(1, 1) * e(2, 0))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn trs_composes_translation_rotation_scale() {
+        // A quarter turn about +y (quaternion x y z w), doubled, then moved 1 m along +z.
+        let h = std::f64::consts::FRAC_1_SQRT_2;
+        let node =
+            serde_json::json!({"translation": [0.0, 0.0, 1.0], "rotation": [0.0, h, 0.0, h], "scale": [2.0, 2.0, 2.0]});
+        let m = local_transform(&node).unwrap();
+        let p = transform(&m, &[1.0, 0.0, 0.0]);
+        assert!((p[0] - 0.0).abs() < 1e-12 && (p[1] - 0.0).abs() < 1e-12 && (p[2] - -1.0).abs() < 1e-12, "{p:?}");
+        // A parent's transform applies after the child's.
+        let parent = local_transform(&serde_json::json!({"translation": [5.0, 0.0, 0.0]})).unwrap();
+        let q = transform(&mul(&parent, &m), &[1.0, 0.0, 0.0]);
+        assert!((q[0] - 5.0).abs() < 1e-12 && (q[2] - -1.0).abs() < 1e-12, "{q:?}");
+        let mirror = local_transform(&serde_json::json!({"scale": [-1.0, 1.0, 1.0]})).unwrap();
+        assert!(det3(&mirror) < 0.0);
+    }
+}

@@ -177,3 +177,25 @@ fn bad_indices_are_refused() {
     .unwrap_err();
     assert_eq!(err.to_string(), "triangle 0 uses vertex 3, but there are only 3 vertices");
 }
+
+#[test]
+fn ascii_ply_with_float_vertex_colours_and_a_quad_face() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("quad.ply");
+    std::fs::write(
+        &path,
+        "ply\nformat ascii 1.0\nelement vertex 4\nproperty double x\nproperty double y\nproperty double z\n\
+         property float red\nproperty float green\nproperty float blue\nelement face 1\n\
+         property list uchar uint vertex_index\nend_header\n\
+         0 0 0 1 0 0\n1 0 0 0 1 0\n1 0 1 0 0 1\n0 0 1 0.5 0.5 0.5\n4 0 3 2 1\n",
+    )
+    .unwrap();
+    let scene = MeshScene::load(&path, &MeshOptions::default()).unwrap();
+    assert_eq!(scene.data().triangles, vec![[0, 3, 2], [0, 2, 1]]);
+    assert_eq!(scene.data().vertex_colours.as_ref().unwrap()[3], [0.5, 0.5, 0.5]);
+    // Counter-clockwise seen from above: the front faces up.
+    assert!(scene.triangle_normal(0)[1] > 0.0);
+    let hit = scene.intersect([0.999, 1.0, 0.001], [0.0, -1.0, 0.0], 0.0, 2.0).unwrap();
+    let c = scene.colour_at(&hit);
+    assert!(c[1] > 0.99 && c[0] < 0.01, "{c:?}");
+}
