@@ -73,12 +73,12 @@ const QUAD: [[f32; 3]; 4] = [[-1.0, 1.0, -2.0], [1.0, 1.0, -2.0], [1.0, -1.0, -2
 /// A GLB of the textured quad, its JSON and binary chunk written here by hand; the quad hangs
 /// under a node that moves it 1 m along +X, under a parent that moves it back.
 fn quad_glb(mode: u32) -> Vec<u8> {
-    let (doc, bin) = quad_gltf(mode);
+    let (doc, bin) = quad_gltf(mode, &png(&checkerboard(), 32, 32), "image/png");
     glb_container(&serde_json::to_vec(&doc).unwrap(), &bin)
 }
 
 /// The quad's glTF JSON and its binary buffer.
-fn quad_gltf(mode: u32) -> (serde_json::Value, Vec<u8>) {
+fn quad_gltf(mode: u32, image: &[u8], mime: &str) -> (serde_json::Value, Vec<u8>) {
     let mut bin = Vec::new();
     // Stored 1 m to the left of where it is drawn: the two nodes move it back.
     for p in QUAD {
@@ -97,8 +97,7 @@ fn quad_gltf(mode: u32) -> (serde_json::Value, Vec<u8>) {
         bin.extend_from_slice(&i.to_le_bytes());
     }
     let img_at = bin.len();
-    let image = png(&checkerboard(), 32, 32);
-    bin.extend_from_slice(&image);
+    bin.extend_from_slice(image);
     while bin.len() % 4 != 0 {
         bin.push(0);
     }
@@ -114,7 +113,7 @@ fn quad_gltf(mode: u32) -> (serde_json::Value, Vec<u8>) {
         "materials": [{"pbrMetallicRoughness": {"baseColorTexture": {"index": 0}}}],
         "textures": [{"source": 0, "sampler": 0}],
         "samplers": [{"wrapS": 33071, "wrapT": 33071}],
-        "images": [{"bufferView": 3, "mimeType": "image/png"}],
+        "images": [{"bufferView": 3, "mimeType": mime}],
         "accessors": [
             {"bufferView": 0, "componentType": 5126, "count": 4, "type": "VEC3", "min": [-2.0, -1.0, -2.0], "max": [0.0, 1.0, -2.0]},
             {"bufferView": 1, "componentType": 5126, "count": 4, "type": "VEC2"},
@@ -149,13 +148,28 @@ fn textured_quad_from_glb_samples_the_right_texels() {
 #[test]
 fn textured_quad_from_gltf_with_a_data_uri_samples_the_right_texels() {
     use base64::Engine;
-    let (mut doc, bin) = quad_gltf(4);
+    let (mut doc, bin) = quad_gltf(4, &png(&checkerboard(), 32, 32), "image/png");
     let b64 = base64::engine::general_purpose::STANDARD.encode(&bin);
     doc["buffers"][0]["uri"] = json!(format!("data:application/octet-stream;base64,{b64}"));
     let dir = tempfile::tempdir().unwrap();
     let path = write(dir.path(), "quad.gltf", &serde_json::to_vec_pretty(&doc).unwrap());
     let scene = MeshScene::load(&path, &MeshOptions::default()).unwrap();
     assert_board(&look_at_quad(&scene), "glTF");
+}
+
+#[test]
+fn jpeg_texture_in_a_glb_decodes_like_the_encoders_reader() {
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/interop/photo444.jpg");
+    let jpeg = std::fs::read(&fixture).unwrap();
+    let (doc, bin) = quad_gltf(4, &jpeg, "image/jpeg");
+    let dir = tempfile::tempdir().unwrap();
+    let path = write(dir.path(), "photo.glb", &glb_container(&serde_json::to_vec(&doc).unwrap(), &bin));
+    let scene = MeshScene::load(&path, &MeshOptions::default()).unwrap();
+    let texture = &scene.data().textures[0];
+    let (rgb, w, h) = unitedvln::encoder::files::read_jpeg(&fixture).unwrap();
+    assert_eq!((texture.width, texture.height), (w, h));
+    let rgb_of_texture: Vec<u8> = texture.rgba.chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect();
+    assert_eq!(rgb_of_texture, rgb);
 }
 
 #[test]
