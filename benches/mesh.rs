@@ -9,7 +9,7 @@
 use std::time::Instant;
 
 use unitedvln::pipeline::PipelineConfig;
-use unitedvln::stages::episodes::{plan_scene, scene_house};
+use unitedvln::world::simulator::{plan_scene, scene_house};
 use unitedvln::world::mesh::export::{ply_bytes, ExportOptions};
 use unitedvln::world::mesh::{MeshOptions, MeshScene};
 

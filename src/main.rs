@@ -360,7 +360,7 @@ fn embed(
 }
 
 fn export_scene(pipeline: &Path, scene: &str, out: &Path) -> Result<()> {
-    use unitedvln::stages::episodes::{scene_house, scene_index};
+    use unitedvln::world::simulator::{scene_house, scene_index};
     let cfg = PipelineConfig::load(pipeline)?;
     let Some(k) = scene_index(&cfg, scene) else {
         let first = unitedvln::sim::scene_id(cfg.simulator.seed, 0);

@@ -14,7 +14,7 @@ use unitedvln::sim::navmap::polyline_length;
 use unitedvln::sim::scene::{Object, Scene};
 use unitedvln::sim::texture::Material;
 use unitedvln::sim::{render_view, View};
-use unitedvln::stages::episodes::scene_house;
+use unitedvln::world::simulator::scene_house;
 use unitedvln::world::mesh::export::{glb_bytes, glb_container, ply_bytes, ExportOptions};
 use unitedvln::world::mesh::{nav_grid, MeshOptions, MeshScene, NavParams, UpAxis};
 
