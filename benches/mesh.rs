@@ -9,9 +9,9 @@
 use std::time::Instant;
 
 use unitedvln::pipeline::PipelineConfig;
-use unitedvln::world::simulator::{plan_scene, scene_house};
 use unitedvln::world::mesh::export::{ply_bytes, ExportOptions};
 use unitedvln::world::mesh::{MeshOptions, MeshScene};
+use unitedvln::world::simulator::{plan_scene, scene_house};
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));

@@ -6,6 +6,7 @@ mod common;
 
 const SUBCOMMANDS: &[&str] = &[
     "run",
+    "export-scene",
     "episodes",
     "simulate",
     "project",

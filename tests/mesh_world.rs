@@ -14,9 +14,9 @@ use unitedvln::sim::navmap::polyline_length;
 use unitedvln::sim::scene::{Object, Scene};
 use unitedvln::sim::texture::Material;
 use unitedvln::sim::{render_view, View};
-use unitedvln::world::simulator::scene_house;
 use unitedvln::world::mesh::export::{glb_bytes, glb_container, ply_bytes, ExportOptions};
 use unitedvln::world::mesh::{nav_grid, MeshOptions, MeshScene, NavParams, UpAxis};
+use unitedvln::world::simulator::scene_house;
 
 fn png(rgb: &[u8], w: u32, h: u32) -> Vec<u8> {
     let mut out = Vec::new();
