@@ -174,6 +174,9 @@ fn write_png(path: &Path, w: u32, h: u32, colour: png::ColorType, depth: png::Bi
     enc.write_header().unwrap().write_image_data(data).unwrap();
 }
 
+const FRAME_INTRINSICS: unitedvln::geometry::Intrinsics =
+    unitedvln::geometry::Intrinsics { fx: 14.0, fy: 14.0, cx: 12.0, cy: 10.0, width: 24, height: 20 };
+
 /// Frames of the tiny house at random standing poses (random heading, a little pitch),
 /// rendered by the simulator at 24×20 with its depth in millimetres.
 fn simulator_frames() -> Vec<(unitedvln::geometry::Pose, unitedvln::geometry::Intrinsics, unitedvln::sim::View)> {
@@ -183,7 +186,7 @@ fn simulator_frames() -> Vec<(unitedvln::geometry::Pose, unitedvln::geometry::In
     let house = scene_house(&cfg, 0);
     let cells = house.nav.navigable_cells();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
-    let intr = unitedvln::geometry::Intrinsics { fx: 14.0, fy: 14.0, cx: 12.0, cy: 10.0, width: 24, height: 20 };
+    let intr = FRAME_INTRINSICS;
     (0..7)
         .map(|_| {
             let (i, j) = cells[rng.random_range(0..cells.len())];
@@ -201,8 +204,12 @@ fn simulator_frames() -> Vec<(unitedvln::geometry::Pose, unitedvln::geometry::In
         .collect()
 }
 
-fn depth_mm(view: &unitedvln::sim::View) -> Vec<u8> {
-    view.depth.iter().flat_map(|&d| ((d as f64 * 1000.0).round() as u16).to_be_bytes()).collect()
+/// A frame's colour as an 8-bit RGB PNG and its depth as a 16-bit millimetre PNG.
+fn write_frame_pngs(rgb: &Path, depth: &Path, view: &unitedvln::sim::View) {
+    let (w, h) = (FRAME_INTRINSICS.width, FRAME_INTRINSICS.height);
+    let mm: Vec<u8> = view.depth.iter().flat_map(|&d| ((d as f64 * 1000.0).round() as u16).to_be_bytes()).collect();
+    write_png(rgb, w, h, png::ColorType::Rgb, png::BitDepth::Eight, &view.rgb);
+    write_png(depth, w, h, png::ColorType::Grayscale, png::BitDepth::Sixteen, &mm);
 }
 
 fn row_major(pose: &unitedvln::geometry::Pose) -> Vec<f64> {
@@ -218,23 +225,11 @@ fn write_seven_scenes(
     let i = frames[0].1;
     std::fs::write(dir.join("camera-intrinsics.txt"), format!("{} 0 {}\n0 {} {}\n0 0 1\n", i.fx, i.cx, i.fy, i.cy))
         .unwrap();
-    for (k, (pose, intr, view)) in frames.iter().enumerate() {
-        let (w, h) = (intr.width, intr.height);
-        write_png(
+    for (k, (pose, _, view)) in frames.iter().enumerate() {
+        write_frame_pngs(
             &dir.join(format!("frame-{k:06}.color.png")),
-            w,
-            h,
-            png::ColorType::Rgb,
-            png::BitDepth::Eight,
-            &view.rgb,
-        );
-        write_png(
             &dir.join(format!("frame-{k:06}.depth.png")),
-            w,
-            h,
-            png::ColorType::Grayscale,
-            png::BitDepth::Sixteen,
-            &depth_mm(view),
+            view,
         );
         let m = row_major(pose);
         let text: String = m.chunks(4).map(|r| format!("{} {} {} {}\n", r[0], r[1], r[2], r[3])).collect();
@@ -249,23 +244,11 @@ fn write_transforms(
     std::fs::create_dir_all(dir.join("images")).unwrap();
     let i = frames[0].1;
     let mut list = Vec::new();
-    for (k, (pose, intr, view)) in frames.iter().enumerate() {
-        let (w, h) = (intr.width, intr.height);
-        write_png(
+    for (k, (pose, _, view)) in frames.iter().enumerate() {
+        write_frame_pngs(
             &dir.join(format!("images/frame_{k:05}.png")),
-            w,
-            h,
-            png::ColorType::Rgb,
-            png::BitDepth::Eight,
-            &view.rgb,
-        );
-        write_png(
             &dir.join(format!("images/depth_{k:05}.png")),
-            w,
-            h,
-            png::ColorType::Grayscale,
-            png::BitDepth::Sixteen,
-            &depth_mm(view),
+            view,
         );
         // OpenCV camera axes to nerfstudio's OpenGL ones: flip camera y and z.
         let mut m = row_major(pose);

@@ -78,16 +78,9 @@ fn vlnce_episodes(cfg: &PipelineConfig) -> Result<(Vec<EpisodeRecord>, u64)> {
     let mut out = Vec::new();
     let mut missing = 0u64;
     for split in &v.splits {
-        let (episodes, file) = if v.path.is_file() {
-            (vlnce::read_episodes(&v.path, &filter)?, v.path.clone())
-        } else {
-            let files = vlnce::split_files(&v.path, split)?;
-            let mut eps = vlnce::read_episodes(&files.episodes, &filter)?;
-            if let Some(gt) = &files.gt {
-                vlnce::join_gt(&mut eps, &vlnce::read_gt(gt)?);
-            }
-            (eps, files.episodes)
-        };
+        let files = split_files(cfg, split)?;
+        let episodes = vlnce::load_split(&files, &filter)?;
+        let file = files.episodes;
         for (index, e) in episodes.into_iter().enumerate() {
             let scene = scene_file(cfg, &e.scene_id);
             if !scene.is_file() {
@@ -168,6 +161,23 @@ fn capture_episode(cfg: &PipelineConfig) -> Result<Vec<EpisodeRecord>> {
     }])
 }
 
+/// The episode file (and gt file) of one configured split. `vlnce.path` may also be one
+/// episode file, which then is the one split named in `vlnce.splits`.
+fn split_files(cfg: &PipelineConfig, split: &str) -> Result<vlnce::SplitFiles> {
+    let v = &cfg.vlnce;
+    if v.path.is_file() {
+        if v.splits.len() != 1 {
+            bail!(
+                "vlnce.path {} is one episode file: name its one split in vlnce.splits (it names {})",
+                v.path.display(),
+                v.splits.len()
+            );
+        }
+        return Ok(vlnce::SplitFiles { episodes: v.path.clone(), gt: None });
+    }
+    vlnce::split_files(&v.path, split).map_err(|e| anyhow::anyhow!("vlnce.path: {e:#}"))
+}
+
 /// A file's name as recorded in the dataset (not the machine's path to it).
 fn file_name(path: &Path) -> String {
     path.file_name().map_or_else(|| path.display().to_string(), |n| n.to_string_lossy().into_owned())
@@ -186,12 +196,10 @@ impl Stage for EpisodesStage {
         "episodes"
     }
     fn preflight(&self, cfg: &PipelineConfig) -> Result<()> {
+        crate::world::preflight(cfg)?;
         if cfg.world.kind == WorldKind::Mesh {
-            crate::world::preflight(cfg)?;
-            if !cfg.vlnce.path.is_file() {
-                for split in &cfg.vlnce.splits {
-                    vlnce::split_files(&cfg.vlnce.path, split).map_err(|e| anyhow::anyhow!("vlnce.path: {e:#}"))?;
-                }
+            for split in &cfg.vlnce.splits {
+                split_files(cfg, split)?;
             }
         }
         Ok(())

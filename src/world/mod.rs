@@ -14,7 +14,7 @@ pub mod simulator;
 pub mod vlnce;
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Mutex;
 
 use anyhow::{anyhow, bail, Result};
@@ -90,7 +90,6 @@ pub fn open_capture(cfg: &PipelineConfig) -> Result<CaptureWorld> {
 }
 
 pub struct MeshWorld {
-    pub scene_id: String,
     pub path: PathBuf,
     pub scene: MeshScene,
     nav_params: NavParams,
@@ -147,18 +146,6 @@ impl World {
             World::House(h) => Ok(candidates(&h.nav, position, heading, min, max)),
             World::Mesh(m) => Ok(candidates(&*m.nav_at(position)?, position, heading, min, max)),
             World::Capture(_) => Ok(Vec::new()),
-        }
-    }
-
-    /// Shortest walkable distance between two floor points, if they are joined.
-    pub fn geodesic_distance(&self, from: [f64; 3], to: [f64; 3]) -> Result<Option<f64>> {
-        let length = |nav: &NavMap| {
-            nav.shortest_path((from[0], from[2]), (to[0], to[2])).map(|p| sim::navmap::polyline_length(&p))
-        };
-        match self {
-            World::House(h) => Ok(length(&h.nav)),
-            World::Mesh(m) => Ok(length(&*m.nav_at(from)?)),
-            World::Capture(_) => Ok(None),
         }
     }
 }
@@ -257,7 +244,7 @@ fn build(cfg: &PipelineConfig, scene_id: &str) -> Result<World> {
             if !path.is_file() {
                 bail!("scene '{scene_id}': no scene file at {} (world.scenes_dir + scene id)", path.display());
             }
-            let scene = load_mesh(&path, up_axis(cfg, scene_id))?;
+            let scene = MeshScene::load(&path, &MeshOptions { up_axis: up_axis(cfg, scene_id) })?;
             let w = &cfg.world;
             let nav_params = NavParams {
                 cell: w.nav_cell,
@@ -266,17 +253,7 @@ fn build(cfg: &PipelineConfig, scene_id: &str) -> Result<World> {
                 max_slope_deg: w.max_slope_deg,
                 step_height: w.step_height,
             };
-            Ok(World::Mesh(MeshWorld {
-                scene_id: scene_id.to_string(),
-                path,
-                scene,
-                nav_params,
-                storeys: Mutex::new(Vec::new()),
-            }))
+            Ok(World::Mesh(MeshWorld { path, scene, nav_params, storeys: Mutex::new(Vec::new()) }))
         }
     }
-}
-
-fn load_mesh(path: &Path, up_axis: UpAxis) -> Result<MeshScene> {
-    MeshScene::load(path, &MeshOptions { up_axis })
 }

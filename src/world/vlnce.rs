@@ -108,9 +108,9 @@ pub fn split_files(dir: &Path, split: &str) -> Result<SplitFiles> {
     bail!("no episode file for split {split} in {}: tried {}", dir.display(), tried.join(", "))
 }
 
-/// Reads a split's episodes (see [`split_files`]) and joins its gt paths when the gt file exists.
-pub fn load_split(dir: &Path, split: &str, filter: &EpisodeFilter) -> Result<Vec<VlnceEpisode>> {
-    let files = split_files(dir, split)?;
+/// Reads a split's episodes (found by [`split_files`]) and joins its gt paths when it has
+/// a gt file.
+pub fn load_split(files: &SplitFiles, filter: &EpisodeFilter) -> Result<Vec<VlnceEpisode>> {
     let mut episodes = read_episodes(&files.episodes, filter)?;
     if let Some(gt) = &files.gt {
         join_gt(&mut episodes, &read_gt(gt)?);
@@ -474,7 +474,7 @@ mod tests {
         assert_eq!(files.episodes, split.join("val_seen.json.gz"));
         assert_eq!(files.gt, Some(split.join("val_seen_gt.json.gz")));
 
-        let eps = load_split(dir.path(), "val_seen", &EpisodeFilter::default()).unwrap();
+        let eps = load_split(&files, &EpisodeFilter::default()).unwrap();
         assert_eq!(eps.len(), 2);
         let e = &eps[0];
         assert_eq!(e.episode_id, "1");
@@ -519,7 +519,7 @@ mod tests {
         write_gz(&dir.path().join("val_unseen_guide_gt.json.gz"), &json!({"41": {"locations": [[1.0, 0.0, 2.0]]}}));
         let files = split_files(dir.path(), "val_unseen").unwrap();
         assert_eq!(files, SplitFiles { episodes: path, gt: Some(dir.path().join("val_unseen_guide_gt.json.gz")) });
-        let eps = load_split(dir.path(), "val_unseen", &EpisodeFilter::default()).unwrap();
+        let eps = load_split(&files, &EpisodeFilter::default()).unwrap();
         let e = &eps[0];
         assert_eq!(e.episode_id, "41");
         assert_eq!(e.language.as_deref(), Some("hi-IN"));

@@ -15,7 +15,7 @@ use std::path::Path;
 use anyhow::{anyhow, bail, Context, Result};
 use serde_json::Value;
 
-use super::{image, MeshData, MeshMaterial, MeshOptions, Wrap};
+use super::{image, MeshData, MeshMaterial, MeshOptions, VertexAttributes, Wrap};
 
 /// Extensions a file may require that change nothing here (unlit is how we render anyway;
 /// quantized attributes are read like any other accessor).
@@ -249,9 +249,7 @@ pub fn load(path: &Path, options: &MeshOptions) -> Result<MeshData> {
     }
     let default_material = out.materials.len();
     let mut uses_default = false;
-    let (mut any_uv, mut any_colour) = (false, false);
-    let mut uvs: Vec<[f32; 2]> = Vec::new();
-    let mut colours: Vec<[f32; 3]> = Vec::new();
+    let mut vertex = VertexAttributes::default();
 
     // (mesh index, world transform) of every mesh instance.
     let mut instances: Vec<(usize, [[f64; 4]; 4])> = Vec::new();
@@ -320,23 +318,20 @@ pub fn load(path: &Path, options: &MeshOptions) -> Result<MeshData> {
                 }
             };
             // Pad the per-vertex arrays of earlier primitives that had none.
-            uvs.resize(base, [0.0; 2]);
-            colours.resize(base, [1.0; 3]);
+            vertex.pad(base);
             if let Some(a) = index(attributes, &format!("TEXCOORD_{set}"))? {
                 let (t, c) = doc.accessor(a).with_context(|| format!("{what} TEXCOORD_{set}"))?;
                 if c != 2 || t.len() != 2 * n {
                     bail!("{what}: TEXCOORD_{set} is not one VEC2 per vertex");
                 }
-                any_uv = true;
-                uvs.extend(t.chunks_exact(2).map(|v| [v[0] as f32, v[1] as f32]));
+                vertex.extend_uvs(t.chunks_exact(2).map(|v| [v[0] as f32, v[1] as f32]));
             }
             if let Some(a) = index(attributes, "COLOR_0")? {
                 let (v, c) = doc.accessor(a).with_context(|| format!("{what} COLOR_0"))?;
                 if !(c == 3 || c == 4) || v.len() != c * n {
                     bail!("{what}: COLOR_0 is not one VEC3 or VEC4 per vertex");
                 }
-                any_colour = true;
-                colours.extend(v.chunks_exact(c).map(|v| [v[0] as f32, v[1] as f32, v[2] as f32]));
+                vertex.extend_colours(v.chunks_exact(c).map(|v| [v[0] as f32, v[1] as f32, v[2] as f32]));
             }
             let indices: Vec<u32> = match index(prim, "indices")? {
                 Some(a) => {
@@ -383,22 +378,7 @@ pub fn load(path: &Path, options: &MeshOptions) -> Result<MeshData> {
             }
         }
     }
-    if uses_default {
-        out.materials.push(MeshMaterial::default());
-    }
-    let nv = out.positions.len();
-    if any_uv {
-        uvs.resize(nv, [0.0; 2]);
-        out.uvs = Some(uvs);
-    }
-    if any_colour {
-        colours.resize(nv, [1.0; 3]);
-        out.vertex_colours = Some(colours);
-    }
-    if out.triangles.is_empty() {
-        bail!("no triangles in the scene");
-    }
-    Ok(out)
+    vertex.finish(out, uses_default, "no triangles in the scene")
 }
 
 /// The GLB header and chunk lengths against the file's size, so a cut-off download says so.

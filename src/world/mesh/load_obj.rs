@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{anyhow, bail, Context, Result};
 
-use super::{image, MeshData, MeshMaterial, MeshOptions, Wrap};
+use super::{image, MeshData, MeshMaterial, MeshOptions, VertexAttributes, Wrap};
 
 pub fn load(path: &Path, options: &MeshOptions) -> Result<MeshData> {
     let dir = path.parent().unwrap_or(Path::new(".")).to_path_buf();
@@ -55,9 +55,7 @@ pub fn load(path: &Path, options: &MeshOptions) -> Result<MeshData> {
     }
     let default_material = out.materials.len();
     let mut uses_default = false;
-    let mut uvs: Vec<[f32; 2]> = Vec::new();
-    let mut colours: Vec<[f32; 3]> = Vec::new();
-    let (mut any_uv, mut any_colour) = (false, false);
+    let mut attributes = VertexAttributes::default();
     for model in &models {
         let mesh = &model.mesh;
         let base = out.positions.len();
@@ -65,15 +63,12 @@ pub fn load(path: &Path, options: &MeshOptions) -> Result<MeshData> {
         for p in mesh.positions.chunks_exact(3) {
             out.positions.push(options.up_axis.to_world([p[0] as f64, p[1] as f64, p[2] as f64]));
         }
-        uvs.resize(base, [0.0; 2]);
-        colours.resize(base, [1.0; 3]);
+        attributes.pad(base);
         if mesh.texcoords.len() == 2 * n && n > 0 {
-            any_uv = true;
-            uvs.extend(mesh.texcoords.chunks_exact(2).map(|t| [t[0], 1.0 - t[1]]));
+            attributes.extend_uvs(mesh.texcoords.chunks_exact(2).map(|t| [t[0], 1.0 - t[1]]));
         }
         if mesh.vertex_color.len() == 3 * n && n > 0 {
-            any_colour = true;
-            colours.extend(mesh.vertex_color.chunks_exact(3).map(|c| [c[0], c[1], c[2]]));
+            attributes.extend_colours(mesh.vertex_color.chunks_exact(3).map(|c| [c[0], c[1], c[2]]));
         }
         let material = match mesh.material_id {
             Some(id) if id < materials.len() => id as u32,
@@ -91,22 +86,7 @@ pub fn load(path: &Path, options: &MeshOptions) -> Result<MeshData> {
             out.triangle_materials.push(material);
         }
     }
-    if uses_default {
-        out.materials.push(MeshMaterial::default());
-    }
-    let nv = out.positions.len();
-    if any_uv {
-        uvs.resize(nv, [0.0; 2]);
-        out.uvs = Some(uvs);
-    }
-    if any_colour {
-        colours.resize(nv, [1.0; 3]);
-        out.vertex_colours = Some(colours);
-    }
-    if out.triangles.is_empty() {
-        bail!("no faces");
-    }
-    Ok(out)
+    attributes.finish(out, uses_default, "no faces")
 }
 
 /// The file of a `map_Kd` statement and whether it asks for clamping. Options come before the

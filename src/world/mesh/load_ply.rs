@@ -77,24 +77,23 @@ impl PropertyAccess for Vertex {
             _ => None,
         };
         if let Some(a) = slot {
-            return match scalar(&property) {
-                Some(v) => {
-                    self.p[a] = v;
-                    PropertyAccessResult::Set
-                }
-                None => PropertyAccessResult::UnsupportedType,
-            };
+            return store(&mut self.p[a], scalar(&property));
         }
         if let Some(c) = colour_slot(key) {
-            return match channel(&property) {
-                Some(v) => {
-                    self.c[c] = v;
-                    PropertyAccessResult::Set
-                }
-                None => PropertyAccessResult::UnsupportedType,
-            };
+            return store(&mut self.c[c], channel(&property));
         }
         PropertyAccessResult::Ignored
+    }
+}
+
+/// Stores a property's value, or says its type is not one the reader takes.
+fn store<T>(slot: &mut T, value: Option<T>) -> PropertyAccessResult {
+    match value {
+        Some(v) => {
+            *slot = v;
+            PropertyAccessResult::Set
+        }
+        None => PropertyAccessResult::UnsupportedType,
     }
 }
 
@@ -113,22 +112,10 @@ impl PropertyAccess for Face {
                 Property::ListUInt(v) => Some(v.into_iter().map(i64::from).collect()),
                 _ => None,
             };
-            return match list {
-                Some(l) => {
-                    self.indices = l;
-                    PropertyAccessResult::Set
-                }
-                None => PropertyAccessResult::UnsupportedType,
-            };
+            return store(&mut self.indices, list);
         }
         if let Some(c) = colour_slot(key) {
-            return match channel(&property) {
-                Some(v) => {
-                    self.c[c] = v;
-                    PropertyAccessResult::Set
-                }
-                None => PropertyAccessResult::UnsupportedType,
-            };
+            return store(&mut self.c[c], channel(&property));
         }
         PropertyAccessResult::Ignored
     }

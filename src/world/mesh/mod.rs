@@ -211,6 +211,55 @@ impl MeshData {
     }
 }
 
+/// Per-vertex texture coordinates and colours gathered over a file's parts, of which some
+/// may have none: those are padded with neutral values (uv 0, colour white).
+#[derive(Default)]
+pub(super) struct VertexAttributes {
+    uvs: Vec<[f32; 2]>,
+    colours: Vec<[f32; 3]>,
+    any_uv: bool,
+    any_colour: bool,
+}
+
+impl VertexAttributes {
+    /// Pads both arrays to `base` vertices, before a part's own attributes.
+    pub(super) fn pad(&mut self, base: usize) {
+        self.uvs.resize(base, [0.0; 2]);
+        self.colours.resize(base, [1.0; 3]);
+    }
+
+    pub(super) fn extend_uvs(&mut self, uvs: impl IntoIterator<Item = [f32; 2]>) {
+        self.any_uv = true;
+        self.uvs.extend(uvs);
+    }
+
+    pub(super) fn extend_colours(&mut self, colours: impl IntoIterator<Item = [f32; 3]>) {
+        self.any_colour = true;
+        self.colours.extend(colours);
+    }
+
+    /// Stores the attributes any part had, adds the default material when a part used it,
+    /// and refuses a file without triangles (`empty` says so in the file's terms).
+    pub(super) fn finish(mut self, mut out: MeshData, uses_default: bool, empty: &str) -> Result<MeshData> {
+        if uses_default {
+            out.materials.push(MeshMaterial::default());
+        }
+        let nv = out.positions.len();
+        if self.any_uv {
+            self.uvs.resize(nv, [0.0; 2]);
+            out.uvs = Some(self.uvs);
+        }
+        if self.any_colour {
+            self.colours.resize(nv, [1.0; 3]);
+            out.vertex_colours = Some(self.colours);
+        }
+        if out.triangles.is_empty() {
+            bail!("{empty}");
+        }
+        Ok(out)
+    }
+}
+
 /// A triangle mesh with a BVH over it: ray casting, colours and RGB-D views.
 #[derive(Debug, Clone)]
 pub struct MeshScene {
