@@ -89,7 +89,7 @@ fn an_exported_house_with_an_r2r_ce_episode_gives_the_simulators_trajectories_an
     let text = |name: &str| {
         batch.column_by_name(name).unwrap().as_any().downcast_ref::<StringArray>().unwrap().value(0).to_string()
     };
-    assert_eq!(text("episode_id"), "val_unseen-17");
+    assert_eq!(text("episode_id"), "val_unseen-simhouse-1-000-17");
     assert_eq!(text("scene_id"), SCENE_ID);
     assert_eq!(text("split"), "val_unseen");
     assert_eq!(text("instruction"), "Walk past the sofa and stop at the door.");

@@ -66,8 +66,10 @@ fn simulator_episodes(cfg: &PipelineConfig) -> Result<Vec<EpisodeRecord>> {
     Ok(out)
 }
 
-/// The episodes of the configured VLN-CE splits. An episode id is `{split}-{episode_id}`:
-/// VLN-CE numbers episodes per split. Returns (episodes, episodes left out for a missing
+/// The episodes of the configured VLN-CE splits. An episode id is
+/// `{split}-{scan}-{episode_id}`: VLN-CE numbers episodes per split, and with the scan in
+/// the id a part (sorted by id) visits its scenes one after another, so later stages hold
+/// one scene at a time. Returns (episodes, episodes left out for a missing
 /// scene file).
 fn vlnce_episodes(cfg: &PipelineConfig) -> Result<(Vec<EpisodeRecord>, u64)> {
     let v = &cfg.vlnce;
@@ -98,7 +100,7 @@ fn vlnce_episodes(cfg: &PipelineConfig) -> Result<(Vec<EpisodeRecord>, u64)> {
                 }
             }
             out.push(EpisodeRecord {
-                episode_id: format!("{split}-{}", e.episode_id),
+                episode_id: format!("{split}-{}-{}", vlnce::scan_name(&e.scene_id), e.episode_id),
                 scene_id: e.scene_id,
                 split: split.clone(),
                 instruction: e.instruction_text,

@@ -13,7 +13,6 @@ pub mod mesh;
 pub mod simulator;
 pub mod vlnce;
 
-use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::Mutex;
 
@@ -195,24 +194,29 @@ pub fn up_axis(cfg: &PipelineConfig, scene_id: &str) -> UpAxis {
     }
 }
 
-/// The worlds of one pipeline, built on first use and kept for the rest of the shard.
+/// The world a shard is observing: one at a time, so memory is bounded by the largest
+/// scene (an MP3D mesh with its textures is hundreds of MB), not by the number of scenes
+/// a shard visits. Episode ids sort scene by scene (`{split}-{scan}-{id}` for VLN-CE,
+/// `{house}-epNNN` for the simulator), and every stage walks its part in id order, so each
+/// scene is built once per split and shard.
 pub struct Worlds<'a> {
     cfg: &'a PipelineConfig,
-    built: BTreeMap<String, World>,
+    current: Option<(String, World)>,
 }
 
 impl<'a> Worlds<'a> {
     pub fn new(cfg: &'a PipelineConfig) -> Self {
-        Worlds { cfg, built: BTreeMap::new() }
+        Worlds { cfg, current: None }
     }
 
     /// The world of a scene id; an error says why the id names no world of this pipeline.
     pub fn get(&mut self, scene_id: &str) -> Result<&World> {
-        if !self.built.contains_key(scene_id) {
-            let world = build(self.cfg, scene_id)?;
-            self.built.insert(scene_id.to_string(), world);
+        if self.current.as_ref().is_none_or(|(id, _)| id != scene_id) {
+            // Drop the previous world before building the next: never two scenes at once.
+            self.current = None;
+            self.current = Some((scene_id.to_string(), build(self.cfg, scene_id)?));
         }
-        Ok(&self.built[scene_id])
+        Ok(&self.current.as_ref().expect("built above").1)
     }
 }
 
