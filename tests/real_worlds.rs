@@ -179,7 +179,9 @@ const FRAME_INTRINSICS: unitedvln::geometry::Intrinsics =
 
 /// Frames of the tiny house at random standing poses (random heading, a little pitch),
 /// rendered by the simulator at 24×20 with its depth in millimetres.
-fn simulator_frames() -> Vec<(unitedvln::geometry::Pose, unitedvln::geometry::Intrinsics, unitedvln::sim::View)> {
+fn simulator_frames(
+    n: usize,
+) -> Vec<(unitedvln::geometry::Pose, unitedvln::geometry::Intrinsics, unitedvln::sim::View)> {
     use nalgebra::{Rotation3, Vector3};
     use rand::{Rng, SeedableRng};
     let cfg = PipelineConfig::parse(common::TINY, "tiny").unwrap();
@@ -187,7 +189,7 @@ fn simulator_frames() -> Vec<(unitedvln::geometry::Pose, unitedvln::geometry::In
     let cells = house.nav.navigable_cells();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
     let intr = FRAME_INTRINSICS;
-    (0..7)
+    (0..n)
         .map(|_| {
             let (i, j) = cells[rng.random_range(0..cells.len())];
             let (x, z) = house.nav.centre(i, j);
@@ -267,9 +269,13 @@ fn write_transforms(
 }
 
 fn capture_toml(path: &Path) -> String {
+    capture_toml_holding_out(path, 3)
+}
+
+fn capture_toml_holding_out(path: &Path, every: usize) -> String {
     let stages = r#""episodes", "simulate", "project", "stq", "gaussians", "render", "quality""#;
     format!(
-        "{}\n[world]\nkind = \"capture\"\n\n[capture]\npath = \"{}\"\nholdout_every = 3\n",
+        "{}\n[world]\nkind = \"capture\"\n\n[capture]\npath = \"{}\"\nholdout_every = {every}\n",
         simulator_toml(stages),
         path.display()
     )
@@ -295,7 +301,7 @@ fn point_cloud(root: &Path) -> Vec<(u32, [f32; 3], [u8; 3])> {
 #[test]
 fn a_capture_as_seven_scenes_and_as_transforms_json_gives_the_frames_point_cloud_and_holdout_quality() {
     let dir = tempfile::tempdir().unwrap();
-    let frames = simulator_frames();
+    let frames = simulator_frames(7);
     write_seven_scenes(&dir.path().join("seven"), &frames);
     write_transforms(&dir.path().join("nerfstudio"), &frames);
     let max_depth = PipelineConfig::parse(common::TINY, "tiny").unwrap().camera.max_depth;
@@ -346,5 +352,40 @@ fn a_capture_as_seven_scenes_and_as_transforms_json_gives_the_frames_point_cloud
             r[0].column_by_name("gt_rgb").unwrap().as_any().downcast_ref::<arrow::array::ListArray>().unwrap().value(0);
         let gt = gt.as_any().downcast_ref::<arrow::array::UInt8Array>().unwrap().values().to_vec();
         assert_eq!(gt, frames[2].2.rgb, "{layout}: ground truth is the held-out photo");
+    }
+}
+
+#[test]
+fn more_held_out_frames_than_one_render_batch_all_get_a_row_in_frame_order() {
+    use arrow::array::UInt32Array;
+    let dir = tempfile::tempdir().unwrap();
+    let frames = simulator_frames(19);
+    write_seven_scenes(&dir.path().join("seven"), &frames);
+    let root = dir.path().join("out");
+    let p = common::write_pipeline(dir.path(), "c.toml", &capture_toml_holding_out(&dir.path().join("seven"), 2));
+    common::ok(&common::unitedvln(&["run", p.to_str().unwrap(), "--out", root.to_str().unwrap()]));
+    let r = read_part(&part_path(&root, "renders", 0, 1), spec("renders").unwrap()).unwrap();
+    let column = |name: &str| -> Vec<u32> {
+        r.iter()
+            .flat_map(|b| {
+                b.column_by_name(name).unwrap().as_any().downcast_ref::<UInt32Array>().unwrap().values().to_vec()
+            })
+            .collect()
+    };
+    // Frames 1, 3, …, 17 are held out: 9, more than one batch of 8.
+    assert_eq!(column("candidate"), (0..9).map(|k| 2 * k + 1).collect::<Vec<u32>>());
+    assert_eq!(column("target"), (0..9).collect::<Vec<u32>>());
+    for (b, k) in
+        r.iter().flat_map(|b| (0..b.num_rows()).map(move |i| (b, i))).zip([1usize, 3, 5, 7, 9, 11, 13, 15, 17])
+    {
+        let gt =
+            b.0.column_by_name("gt_rgb")
+                .unwrap()
+                .as_any()
+                .downcast_ref::<arrow::array::ListArray>()
+                .unwrap()
+                .value(b.1);
+        let gt = gt.as_any().downcast_ref::<arrow::array::UInt8Array>().unwrap().values().to_vec();
+        assert_eq!(gt, frames[k].2.rgb, "held-out frame {k}'s photo");
     }
 }

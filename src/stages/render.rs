@@ -22,7 +22,7 @@ use crate::geometry::{Intrinsics, Pose};
 use crate::pipeline::{PipelineConfig, ShardContext, ShardOutput, Stage, StageName};
 use crate::progress::Progress;
 use crate::render::splat::gpu::GpuOptions;
-use crate::render::splat::{DeviceChoice, SplatCamera, SplatImage, SplatSettings, Splatter};
+use crate::render::splat::{DeviceChoice, Gaussians, SplatCamera, SplatImage, SplatSettings, Splatter};
 use crate::world::{CaptureWorld, World, Worlds};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -141,11 +141,15 @@ pub fn targets(cfg: &PipelineConfig, ctx: &StepContext, visited: &[[f64; 3]]) ->
     out
 }
 
-/// The held-out frames of a capture as targets (kind `holdout`, `candidate` = frame index).
-fn holdout_targets(c: &CaptureWorld, visited: &[[f64; 3]]) -> Result<Vec<Target>> {
-    c.held_out_frames()
-        .into_iter()
-        .map(|k| {
+/// Held-out frames decoded and splatted together (each holds its photo, depth and
+/// splatted image while its batch is written).
+const HOLDOUT_BATCH: usize = 8;
+
+/// Held-out frames of a capture as targets (kind `holdout`, `candidate` = frame index).
+fn holdout_targets(c: &CaptureWorld, frames: &[usize], visited: &[[f64; 3]]) -> Result<Vec<Target>> {
+    frames
+        .iter()
+        .map(|&k| {
             let frame = c.index.load_frame(k)?;
             let t = frame.pose.translation;
             let nearest = visited.iter().map(|&v| floor_distance([t.x, t.y, t.z], v)).fold(f64::INFINITY, f64::min);
@@ -158,6 +162,66 @@ fn holdout_targets(c: &CaptureWorld, visited: &[[f64; 3]]) -> Result<Vec<Target>
             })
         })
         .collect()
+}
+
+/// What one step's targets are rendered with.
+struct TargetBatch<'a> {
+    cfg: &'a PipelineConfig,
+    splatter: &'a Splatter,
+    settings: &'a SplatSettings,
+    gaussians: &'a Gaussians,
+    world: &'a World,
+    step: &'a StepContext,
+}
+
+impl TargetBatch<'_> {
+    /// Splats `targets` (numbered from `first` in the `target` column) in one batch (one GPU
+    /// submission), pairs each view with its ground truth (the world's render, or a
+    /// recorded frame) and writes their rows. Returns the number of views.
+    fn render(&self, targets: Vec<Target>, first: u32, writer: &mut PartWriter) -> Result<u64> {
+        let (cfg, sc, g) = (self.cfg, self.step, self.gaussians);
+        let intr = sc.views[0].2;
+        let cams: Vec<SplatCamera> = targets
+            .iter()
+            .flat_map(|t| {
+                let cam_intr = t.recorded.as_ref().map_or(intr, |r| r.0);
+                t.views.iter().map(move |(_, p)| SplatCamera::from_pose(p, &cam_intr))
+            })
+            .collect();
+        if cams.is_empty() {
+            return Ok(0);
+        }
+        let started = Instant::now();
+        let mut images = self.splatter.render_views(g, &cams, self.settings)?.into_iter();
+        let ms = started.elapsed().as_secs_f64() * 1e3 / cams.len() as f64;
+        let mut rows = RowBuilder::default();
+        for (t, mut target) in targets.into_iter().enumerate() {
+            // A recorded target has one view: its recording moves into the row.
+            let mut recorded = target.recorded.take();
+            for (view, pose) in &target.views {
+                let img = images.next().expect("one image per camera");
+                let (view_intr, gt) = match recorded.take() {
+                    Some((i, v)) => (i, v),
+                    None => (intr, self.world.render_view(pose, &intr, cfg.camera.max_depth)?),
+                };
+                rows.push(
+                    sc,
+                    first + t as u32,
+                    &target,
+                    *view,
+                    pose,
+                    &view_intr,
+                    &img,
+                    gt,
+                    g.len() as u32,
+                    cfg.render.timing.then_some(ms as f32),
+                );
+            }
+        }
+        let views = cams.len() as u64;
+        writer.write(&rows.finish(writer.schema())?)?;
+        Ok(views)
+    }
 }
 
 impl Stage for RenderStage {
@@ -210,52 +274,21 @@ impl Stage for RenderStage {
                 .map_err(|e| anyhow!("{}: episode {id}: ground truth: {e:#}", traj_path.display()))?;
             let visited: Vec<[f64; 3]> =
                 contexts.range((id.to_string(), 0)..=(id.to_string(), step)).map(|(_, s)| s.agent_position).collect();
-            let intr = sc.views[0].2;
-            let mut rows = RowBuilder::default();
-            let mut targets = targets(cfg, sc, &visited);
+            let batch = TargetBatch { cfg, splatter: &splatter, settings: &settings, gaussians: &g, world, step: sc };
+            let targets = targets(cfg, sc, &visited);
+            let mut first = targets.len() as u32;
+            views_done += batch.render(targets, 0, &mut writer)?;
             if let World::Capture(c) = world {
-                // Held-out frames are rendered once, from everything the capture observed.
+                // Held-out frames are rendered once, from everything the capture observed,
+                // a few at a time: a long capture holds hundreds.
                 let last =
                     contexts.range((id.to_string(), 0)..=(id.to_string(), u32::MAX)).next_back().map(|(k, _)| k.1);
                 if last == Some(step) {
-                    targets.extend(holdout_targets(c, &visited)?);
+                    for frames in c.held_out_frames().chunks(HOLDOUT_BATCH) {
+                        views_done += batch.render(holdout_targets(c, frames, &visited)?, first, &mut writer)?;
+                        first += frames.len() as u32;
+                    }
                 }
-            }
-            // All views of the step in one batch (one GPU submission).
-            let cams: Vec<SplatCamera> = targets
-                .iter()
-                .flat_map(|t| {
-                    let cam_intr = t.recorded.as_ref().map_or(intr, |r| r.0);
-                    t.views.iter().map(move |(_, p)| SplatCamera::from_pose(p, &cam_intr))
-                })
-                .collect();
-            let started = Instant::now();
-            let mut images = splatter.render_views(&g, &cams, &settings)?.into_iter();
-            let ms = started.elapsed().as_secs_f64() * 1e3 / cams.len().max(1) as f64;
-            for (t, target) in targets.iter().enumerate() {
-                for (view, pose) in &target.views {
-                    let img = images.next().expect("one image per camera");
-                    let (view_intr, gt) = match &target.recorded {
-                        Some((i, v)) => (*i, v.clone()),
-                        None => (intr, world.render_view(pose, &intr, cfg.camera.max_depth)?),
-                    };
-                    rows.push(
-                        sc,
-                        t as u32,
-                        target,
-                        *view,
-                        pose,
-                        &view_intr,
-                        &img,
-                        gt,
-                        g.len() as u32,
-                        cfg.render.timing.then_some(ms as f32),
-                    );
-                    views_done += 1;
-                }
-            }
-            if !rows.is_empty() {
-                writer.write(&rows.finish(writer.schema())?)?;
             }
             progress.inc(1);
             Ok(())
@@ -291,10 +324,6 @@ struct RowBuilder {
 }
 
 impl RowBuilder {
-    fn is_empty(&self) -> bool {
-        self.ids.is_empty()
-    }
-
     #[allow(clippy::too_many_arguments)]
     fn push(
         &mut self,
