@@ -48,9 +48,39 @@ fn main() {
             kept[t] = res.keep;
         }
     }
+    // Step 1 and step 15 timed alternately (step 15 on copies of the state after step 14), so
+    // both see the same load on a shared machine: the ratio the target is about.
+    let interleaved = env("STQ_BENCH_INTERLEAVED").unwrap_or(0);
+    if interleaved > 0 {
+        let mut before_last = IncrementalStq::new(params);
+        for (centre, new) in &steps[..STEPS - 1] {
+            before_last.step(new, *centre);
+        }
+        let (mut first, mut last) = (Vec::new(), Vec::new());
+        for _ in 0..interleaved {
+            let mut inc = IncrementalStq::new(params);
+            let start = Instant::now();
+            inc.step(&steps[0].1, steps[0].0);
+            first.push(start.elapsed().as_secs_f64());
+            drop(inc);
+            let mut inc = before_last.clone();
+            let start = Instant::now();
+            inc.step(&steps[STEPS - 1].1, steps[STEPS - 1].0);
+            last.push(start.elapsed().as_secs_f64());
+        }
+        let min = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
+        let (fm, lm) = (min(&first), min(&last));
+        let (f, l) = (median(first), median(last));
+        println!(
+            "interleaved, {interleaved} pairs: medians step 1 {f:.3} s, step 15 {l:.3} s, {:.2}x; minima {fm:.3} s, {lm:.3} s, {:.2}x",
+            l / f,
+            lm / fm
+        );
+    }
     // From scratch is measured at steps 1, 6 and 15 (Σ_t |B_t| over every step would take
     // many minutes); its output is checked against the incremental sampler's.
-    let measured = [1usize, 6, 15];
+    // STQ_BENCH_SCRATCH_REPEATS=0 skips it (for profiling the incremental sampler).
+    let measured: &[usize] = if scratch_repeats == 0 { &[] } else { &[1, 6, 15] };
     let mut scratch_times = Vec::new();
     let mut window = Vec::new();
     let mut b: Vec<[f32; 3]> = Vec::new();
@@ -80,12 +110,13 @@ fn main() {
         let scratch = scratch_times.iter().find(|s| s.0 == t + 1).map_or(String::new(), |s| format!("{:.3}", s.1));
         println!("{:>4}  {nb:>9}  {nw:>14}  {m:>13.3}  {scratch:>14}", t + 1);
     }
-    let s1 = scratch_times[0].1;
-    let s15 = scratch_times[2].1;
+    let scratch_ratio = match scratch_times.as_slice() {
+        [first, .., last] => format!("{:.2}x", last.1 / first.1),
+        _ => "not measured".to_string(),
+    };
     println!(
-        "step 15 / step 1: incremental {:.2}x, from scratch {:.2}x; incremental episode total {:.2} s",
+        "step 15 / step 1: incremental {:.2}x, from scratch {scratch_ratio}; incremental episode total {:.2} s",
         inc_med[STEPS - 1] / inc_med[0],
-        s15 / s1,
         inc_med.iter().sum::<f64>()
     );
 }

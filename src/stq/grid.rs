@@ -2,15 +2,27 @@
 //! query, for the incremental sampler: the survivors of Eq. 4 change a little at every
 //! step, and a grid takes those changes in place (kiddo's mutable tree panics when many
 //! points share one coordinate, which projected planes do).
+//!
+//! Cells hold their points' positions beside the indices: a query reads each cell as one
+//! run of memory instead of one load per point from B_t's arrival-ordered array, which on
+//! a long episode is far larger than the caches (12 more bytes per survivor).
 
 use super::d2;
 use super::CellMap;
 
 pub type Cell = [i32; 3];
 
+/// A point of the grid: its index and position.
+#[derive(Clone, Copy, Debug)]
+pub struct Entry {
+    pub index: u32,
+    pub p: [f32; 3],
+}
+
+#[derive(Clone)]
 pub struct PointGrid {
     cell: f64,
-    cells: CellMap<Cell, Vec<u32>>,
+    cells: CellMap<Cell, Vec<Entry>>,
     len: usize,
 }
 
@@ -37,6 +49,11 @@ impl PointGrid {
         (lo, hi)
     }
 
+    /// The points of one cell (empty when it holds none).
+    pub fn points_of_cell(&self, cell: &Cell) -> &[Entry] {
+        self.cells.get(cell).map_or(&[], Vec::as_slice)
+    }
+
     pub fn len(&self) -> usize {
         self.len
     }
@@ -48,7 +65,7 @@ impl PointGrid {
     /// Calls `f` with the points of every non-empty cell in the inclusive box `lo..=hi`, until
     /// it returns true; returns whether it did. Walks the box or the grid's cells, whichever
     /// is smaller.
-    pub fn any_in_box(&self, lo: Cell, hi: Cell, mut f: impl FnMut(&[u32]) -> bool) -> bool {
+    pub fn any_in_box(&self, lo: Cell, hi: Cell, mut f: impl FnMut(&[Entry]) -> bool) -> bool {
         let cells: i64 = (0..3).map(|a| (hi[a] as i64 - lo[a] as i64 + 1).max(0)).product();
         if cells > self.cells.len() as i64 {
             return self.cells.iter().any(|(c, list)| (0..3).all(|a| lo[a] <= c[a] && c[a] <= hi[a]) && f(list));
@@ -68,7 +85,7 @@ impl PointGrid {
     }
 
     pub fn insert(&mut self, index: u32, p: &[f32; 3]) {
-        self.cells.entry(self.cell_of(p)).or_default().push(index);
+        self.cells.entry(self.cell_of(p)).or_default().push(Entry { index, p: *p });
         self.len += 1;
     }
 
@@ -82,7 +99,7 @@ impl PointGrid {
             gone.sort_unstable();
             let list = self.cells.get_mut(&cell).expect("removed point is in the grid");
             let before = list.len();
-            list.retain(|i| gone.binary_search(i).is_err());
+            list.retain(|e| gone.binary_search(&e.index).is_err());
             assert_eq!(before - list.len(), gone.len(), "removed points are in the grid once");
             if list.is_empty() {
                 self.cells.remove(&cell);
@@ -105,17 +122,17 @@ impl PointGrid {
         let mut r = 0i32;
         loop {
             if r == 0 {
-                seen += self.scan(c, points, me, k, &mut best);
+                seen += self.scan(c, p, me, k, &mut best);
             } else {
                 for i in -r..=r {
                     for j in -r..=r {
                         if i.abs() == r || j.abs() == r {
                             for l in -r..=r {
-                                seen += self.scan([c[0] + i, c[1] + j, c[2] + l], points, me, k, &mut best);
+                                seen += self.scan([c[0] + i, c[1] + j, c[2] + l], p, me, k, &mut best);
                             }
                         } else {
-                            seen += self.scan([c[0] + i, c[1] + j, c[2] - r], points, me, k, &mut best);
-                            seen += self.scan([c[0] + i, c[1] + j, c[2] + r], points, me, k, &mut best);
+                            seen += self.scan([c[0] + i, c[1] + j, c[2] - r], p, me, k, &mut best);
+                            seen += self.scan([c[0] + i, c[1] + j, c[2] + r], p, me, k, &mut best);
                         }
                     }
                 }
@@ -144,14 +161,13 @@ impl PointGrid {
 
     /// Offers the points of one cell to the sorted `best` (at most `k`); returns how many
     /// points the cell holds.
-    fn scan(&self, cell: Cell, points: &[[f32; 3]], me: u32, k: usize, best: &mut Vec<(f32, u32)>) -> usize {
+    fn scan(&self, cell: Cell, p: &[f32; 3], me: u32, k: usize, best: &mut Vec<(f32, u32)>) -> usize {
         let Some(list) = self.cells.get(&cell) else { return 0 };
-        let p = &points[me as usize];
-        for &j in list {
-            if j == me {
+        for q in list {
+            if q.index == me {
                 continue;
             }
-            let e = (d2(p, &points[j as usize]), j);
+            let e = (d2(p, &q.p), q.index);
             if best.len() == k {
                 let last = best[k - 1];
                 if e.0.total_cmp(&last.0).then(e.1.cmp(&last.1)).is_ge() {

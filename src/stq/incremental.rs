@@ -12,7 +12,8 @@
 //! - the K nearest survivors of a point change only if one of them was removed (then it is
 //!   re-queried, like the new survivors) or a new survivor is closer than its K-th
 //!   neighbour (then the newcomers, found in a grid of this step's new survivors, are
-//!   merged into its list);
+//!   merged into its list); only survivors in grid cells next to a change, and the few
+//!   whose K-th ball is wider than a cell, are looked at;
 //! - peak flags (K density lookups per survivor) and the Γ quantile (one select) are
 //!   recomputed over all survivors every step: both are linear passes, cheap next to the
 //!   neighbour queries.
@@ -21,12 +22,13 @@
 
 use rayon::prelude::*;
 
-use super::grid::PointGrid;
+use super::grid::{Cell, Entry, PointGrid};
 use super::{density_of, eq4_neighbourhood, near_occupied, quantile, voxel_key, within_radius, StqParams, StqResult};
 use super::{CellMap, CellSet};
 
 type Voxel = (i32, i32, i32);
 
+#[derive(Clone)]
 pub struct IncrementalStq {
     params: StqParams,
     /// B_t in arrival order; indices into it are the point ids.
@@ -222,16 +224,26 @@ impl IncrementalStq {
                 newcomers.insert(i, &self.xyz[i as usize]);
             }
             let old = self.k;
-            all.par_iter()
-                .with_min_len(1024)
-                .filter_map(|&i| {
-                    let list = &self.neighbours[i as usize * kk..i as usize * kk + old];
-                    if is_added[i as usize] || (!removed.is_empty() && list.iter().any(|&j| is_removed[j as usize])) {
-                        return Some((i, self.survivors.nearest(&self.xyz, i, k)));
-                    }
-                    self.merge_newcomers(i, &newcomers).map(|nb| (i, nb))
+            let (cells, wide) = self.candidates(&all, added, removed);
+            let update = |i: u32, near: Option<&Neighbourhood>| {
+                let list = &self.neighbours[i as usize * kk..i as usize * kk + old];
+                if is_added[i as usize] || (!removed.is_empty() && list.iter().any(|&j| is_removed[j as usize])) {
+                    return Some((i, self.survivors.nearest(&self.xyz, i, k)));
+                }
+                self.merge_newcomers(i, &newcomers, near).map(|nb| (i, nb))
+            };
+            let update = &update;
+            let newcomers = &newcomers;
+            let mut rows: Vec<(u32, Vec<(f32, u32)>)> = cells
+                .par_iter()
+                .with_min_len(16)
+                .flat_map_iter(|c| {
+                    let near = Neighbourhood::of(newcomers, *c);
+                    self.survivors.points_of_cell(c).iter().filter_map(move |e| update(e.index, Some(&near)))
                 })
-                .collect()
+                .collect();
+            rows.par_extend(wide.par_iter().with_min_len(256).filter_map(|&i| update(i, None)));
+            rows
         };
         self.k = k;
         for (i, nb) in rows {
@@ -245,10 +257,49 @@ impl IncrementalStq {
         all
     }
 
+    /// The survivors whose K nearest this step's added and removed survivors can change, in
+    /// no particular order: those in a survivor-grid cell at or next to a cell that holds an
+    /// added or removed point, and those whose K-th ball reaches further than one cell edge.
+    /// Any other survivor's ball lies within its cell and the 26 around it, where nothing
+    /// changed, so skipping it is exact; on a long episode most of B_t is skipped this way
+    /// instead of being looked at point by point. Returned as the touched cells that hold
+    /// survivors, and the wide survivors outside them.
+    fn candidates(&self, all: &[u32], added: &[u32], removed: &[u32]) -> (Vec<Cell>, Vec<u32>) {
+        let grid = &self.survivors;
+        let changed: CellSet<Cell> =
+            added.iter().chain(removed).map(|&i| grid.cell_of(&self.xyz[i as usize])).collect();
+        let mut touched: CellSet<Cell> = CellSet::default();
+        touched.reserve(changed.len() * 8);
+        for c in &changed {
+            for dx in -1..=1 {
+                for dy in -1..=1 {
+                    for dz in -1..=1 {
+                        touched.insert([c[0] + dx, c[1] + dy, c[2] + dz]);
+                    }
+                }
+            }
+        }
+        let cells: Vec<Cell> = touched.iter().filter(|c| !grid.points_of_cell(c).is_empty()).copied().collect();
+        // The margin keeps the ball's cell range within the neighbours whatever the rounding
+        // of the divisions in `cells_of_ball`.
+        let reach = grid.cell_edge() * (1.0 - 1e-6);
+        let wide: Vec<u32> = all
+            .par_iter()
+            .with_min_len(4096)
+            .filter(|&&i| {
+                kth_ball_radius(self.kth[i as usize]) >= reach
+                    && !touched.contains(&grid.cell_of(&self.xyz[i as usize]))
+            })
+            .copied()
+            .collect();
+        (cells, wide)
+    }
+
     /// The K nearest of survivor `i` with this step's newcomers merged in, or None when no
     /// newcomer is within its K-th distance (a newcomer that enters the list has d² at most
-    /// the old K-th, so it lies in that closed ball).
-    fn merge_newcomers(&self, i: u32, newcomers: &PointGrid) -> Option<Vec<(f32, u32)>> {
+    /// the old K-th, so it lies in that closed ball). `near`, the newcomers around the
+    /// survivor's cell, saves the grid lookups when the ball stays within it.
+    fn merge_newcomers(&self, i: u32, newcomers: &PointGrid, near: Option<&Neighbourhood>) -> Option<Vec<(f32, u32)>> {
         let (k, kk) = (self.k, self.params.k);
         if k == 0 {
             return None;
@@ -256,18 +307,25 @@ impl IncrementalStq {
         let p = &self.xyz[i as usize];
         let kth = self.kth[i as usize];
         let last = self.neighbours[i as usize * kk + k - 1];
-        let radius = (kth as f64).sqrt() * (1.0 + 1e-6) + 1e-9;
-        let (lo, hi) = newcomers.cells_of_ball(p, radius);
+        let (lo, hi) = newcomers.cells_of_ball(p, kth_ball_radius(kth));
         let mut fresh: Vec<(f32, u32)> = Vec::new();
-        newcomers.any_in_box(lo, hi, |list| {
-            for &j in list {
-                let e = (super::d2(p, &self.xyz[j as usize]), j);
+        let mut offer = |list: &[Entry]| {
+            for q in list {
+                let e = (super::d2(p, &q.p), q.index);
                 if e.0.total_cmp(&kth).then(e.1.cmp(&last)).is_lt() {
                     fresh.push(e);
                 }
             }
             false
-        });
+        };
+        match near.filter(|n| n.covers(lo, hi)) {
+            Some(near) => near.each_in_box(lo, hi, |list| {
+                offer(list);
+            }),
+            None => {
+                newcomers.any_in_box(lo, hi, offer);
+            }
+        }
         if fresh.is_empty() {
             return None;
         }
@@ -340,5 +398,50 @@ impl IncrementalStq {
             }
         }
         out
+    }
+}
+
+/// A radius whose closed ball holds every point with `d2` at most `kth` (the f32 rounding of
+/// `d2` is far below the margin).
+fn kth_ball_radius(kth: f32) -> f64 {
+    (kth as f64).sqrt() * (1.0 + 1e-6) + 1e-9
+}
+
+/// The newcomers in the 27 cells around one survivor cell, looked up once for all of the
+/// cell's survivors.
+struct Neighbourhood<'a> {
+    centre: Cell,
+    cells: [&'a [Entry]; 27],
+}
+
+impl<'a> Neighbourhood<'a> {
+    fn of(grid: &'a PointGrid, centre: Cell) -> Self {
+        let mut cells: [&'a [Entry]; 27] = [&[]; 27];
+        for (slot, cell) in cells.iter_mut().enumerate() {
+            let (dx, dy, dz) = (slot as i32 / 9 - 1, slot as i32 / 3 % 3 - 1, slot as i32 % 3 - 1);
+            *cell = grid.points_of_cell(&[centre[0] + dx, centre[1] + dy, centre[2] + dz]);
+        }
+        Neighbourhood { centre, cells }
+    }
+
+    /// Whether the inclusive cell box lies within the 27 cells.
+    fn covers(&self, lo: Cell, hi: Cell) -> bool {
+        (0..3).all(|a| lo[a] >= self.centre[a] - 1 && hi[a] <= self.centre[a] + 1)
+    }
+
+    /// Calls `f` with the newcomers of each cell of a box that [`Self::covers`] accepts.
+    fn each_in_box(&self, lo: Cell, hi: Cell, mut f: impl FnMut(&[Entry])) {
+        let c = self.centre;
+        for x in lo[0]..=hi[0] {
+            for y in lo[1]..=hi[1] {
+                for z in lo[2]..=hi[2] {
+                    let slot = ((x - c[0] + 1) * 9 + (y - c[1] + 1) * 3 + (z - c[2] + 1)) as usize;
+                    let list = self.cells[slot];
+                    if !list.is_empty() {
+                        f(list);
+                    }
+                }
+            }
+        }
     }
 }
