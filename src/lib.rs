@@ -11,6 +11,7 @@ pub mod inspect;
 pub mod metrics;
 pub mod pipeline;
 pub mod progress;
+pub mod release;
 pub mod render;
 pub mod report;
 pub mod sim;

@@ -11,7 +11,11 @@ use unitedvln::pipeline::{self, PipelineConfig, RunOptions, StageName};
 use unitedvln::render::splat::DeviceChoice;
 
 #[derive(Parser)]
-#[command(name = "unitedvln", version, about = "Data pipeline for UnitedVLN-style VLN-CE agents")]
+#[command(
+    name = "unitedvln",
+    version = concat!(env!("CARGO_PKG_VERSION"), " (source commit ", env!("UNITEDVLN_SOURCE_COMMIT"), ")"),
+    about = "Data pipeline for UnitedVLN-style VLN-CE agents"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -135,13 +139,27 @@ enum Command {
         allow_incomplete: bool,
     },
     /// Check every part of an output root (or of the named datasets) against its manifest:
-    /// all parts present, sizes and sha256 match. Exits non-zero on any mismatch.
+    /// all parts present, sizes and sha256 match. On a release directory: every checksum,
+    /// schema version and count of its card. Exits non-zero on any mismatch.
     Verify {
-        /// An output root, or one dataset directory.
+        /// An output root, one dataset directory, or a release directory (it holds release.json).
         root: PathBuf,
         /// Only these datasets of the root (default: all).
         datasets: Vec<String>,
+        /// Releases only: also rerun the release's pipeline.toml into a scratch root and compare
+        /// every part byte for byte (datasets of CLIP features or GPU renders may differ on other hardware).
+        #[arg(long)]
+        rebuild: bool,
+        /// With --rebuild: the scratch root to rerun into (empty or new; default: one under the temporary directory).
+        #[arg(long, requires = "rebuild")]
+        scratch: Option<PathBuf>,
+        /// With --rebuild: keep the scratch root afterwards.
+        #[arg(long, requires = "rebuild")]
+        keep_scratch: bool,
     },
+    /// Make an immutable dataset release of an output root: the parts, their manifests, a
+    /// release manifest (release.json), a dataset card (README.md) and SHA256SUMS.
+    Release(ReleaseArgs),
     /// Stage `encode`: CLIP patch features placed at their depth (trajectories → feature_cloud).
     Encode(RunArgs),
     /// Stage `targets`: CLIP embeddings of the ground truth of every rendered view (renders → clip_targets).
@@ -167,6 +185,37 @@ enum Command {
         /// An output root, a dataset directory or one Parquet file.
         path: PathBuf,
     },
+}
+
+#[derive(Args)]
+struct ReleaseArgs {
+    /// The output root of a finished run.
+    root: PathBuf,
+    /// The pipeline file that made the root (copied into the release; every dataset's
+    /// configuration hash must match it).
+    #[arg(long)]
+    pipeline: PathBuf,
+    /// The release's name, e.g. unitedvln-r2r-ce.
+    #[arg(long)]
+    name: String,
+    /// The release's version, e.g. 1.0.0.
+    #[arg(long)]
+    version: String,
+    /// The release directory to create; it must not exist (releases are never overwritten).
+    #[arg(long)]
+    out: PathBuf,
+    /// Datasets to release, comma-separated (default: every dataset of the root).
+    #[arg(long, value_delimiter = ',')]
+    datasets: Vec<String>,
+    /// Also write one DATASET.tar.zst per dataset.
+    #[arg(long)]
+    tar: bool,
+    /// The release's licence and the terms of its inputs (scene meshes, episodes, weights), e.g. "CC BY-NC 4.0; MP3D terms of use".
+    #[arg(long, visible_alias = "license")]
+    licence: String,
+    /// Whom to credit for the inputs (papers, datasets), as it should appear on the card.
+    #[arg(long, default_value = "")]
+    attribution: String,
 }
 
 #[derive(Subcommand)]
@@ -373,6 +422,54 @@ fn export_scene(pipeline: &Path, scene: &str, out: &Path) -> Result<()> {
     Ok(())
 }
 
+fn release(a: &ReleaseArgs) -> Result<()> {
+    let req = unitedvln::release::ReleaseRequest {
+        root: a.root.clone(),
+        pipeline: a.pipeline.clone(),
+        name: a.name.clone(),
+        version: a.version.clone(),
+        out: a.out.clone(),
+        datasets: a.datasets.clone(),
+        tar: a.tar,
+        licence: a.licence.clone(),
+        attribution: a.attribution.clone(),
+    };
+    print!("{}", unitedvln::release::release(&req)?);
+    Ok(())
+}
+
+fn verify(root: &Path, datasets: &[String], rebuild: bool, scratch: Option<&Path>, keep_scratch: bool) -> Result<()> {
+    use unitedvln::release;
+    if release::is_release(root) {
+        if !datasets.is_empty() {
+            bail!("{} is a release: it is verified whole (leave out the dataset names)", root.display());
+        }
+        let (text, ok) = release::check::verify_release(root)?;
+        print!("{text}");
+        if !ok {
+            bail!("verify: the release in {} does not match its manifest (see above)", root.display());
+        }
+        if rebuild {
+            let opts = release::rebuild::RebuildOptions { scratch: scratch.map(Path::to_path_buf), keep_scratch };
+            let (text, ok) = release::rebuild::rebuild(root, &opts)?;
+            print!("{text}");
+            if !ok {
+                bail!("verify --rebuild: the rebuild of {} differs from the release (see above)", root.display());
+            }
+        }
+        return Ok(());
+    }
+    if rebuild {
+        bail!("--rebuild works on releases (a directory with release.json); {} is not one", root.display());
+    }
+    let (text, ok) = unitedvln::pipeline::integrity::verify(root, datasets)?;
+    print!("{text}");
+    if !ok {
+        bail!("verify: {} does not match its manifests (see above)", root.display());
+    }
+    Ok(())
+}
+
 /// glibc raises its mmap threshold each time a large buffer is freed (up to 32 MiB), after
 /// which batch-sized buffers come from the heap and stay resident when freed: memory then
 /// creeps up with the number of batches (episodes) though the live data does not. A fixed
@@ -434,15 +531,10 @@ fn main() -> ExitCode {
         }
         Command::ExportScene { pipeline, scene, out } => export_scene(pipeline, scene, out),
         Command::Inspect { path } => unitedvln::inspect::inspect(path).map(|r| print!("{r}")),
-        Command::Verify { root, datasets } => {
-            unitedvln::pipeline::integrity::verify(root, datasets).and_then(|(text, ok)| {
-                print!("{text}");
-                if !ok {
-                    bail!("verify: {} does not match its manifests (see above)", root.display());
-                }
-                Ok(())
-            })
+        Command::Verify { root, datasets, rebuild, scratch, keep_scratch } => {
+            verify(root, datasets, *rebuild, scratch.as_deref(), *keep_scratch)
         }
+        Command::Release(a) => release(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

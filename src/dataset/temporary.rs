@@ -90,8 +90,17 @@ fn stale_reason(host_of: Option<&str>, pid: u32, modified: Option<SystemTime>) -
     })
 }
 
-/// Removes the stale temporaries of `target` (same directory, same final name) and returns
-/// how many it removed. Temporaries of live processes — another array task writing the same
+/// Removes a temporary: a file, or the directory of a release being built.
+fn remove_path(p: &Path) -> std::io::Result<()> {
+    if p.is_dir() {
+        std::fs::remove_dir_all(p)
+    } else {
+        std::fs::remove_file(p)
+    }
+}
+
+/// Removes the stale temporaries of `target` (same directory, same final name; files, or
+/// directories of a release being built) and returns how many it removed. Temporaries of live processes — another array task writing the same
 /// root — are left alone.
 pub fn remove_stale(target: &Path) -> usize {
     let (Some(dir), Some(name)) = (target.parent(), target.file_name()) else { return 0 };
@@ -104,7 +113,7 @@ pub fn remove_stale(target: &Path) -> usize {
         let modified = e.metadata().and_then(|m| m.modified()).ok();
         if let Some(why) = stale_reason(host_of.as_deref(), pid, modified) {
             let p = e.path();
-            if std::fs::remove_file(&p).is_ok() {
+            if remove_path(&p).is_ok() {
                 tracing::info!("removed stale temporary {} ({why})", p.display());
                 removed += 1;
             }
@@ -179,10 +188,20 @@ impl Drop for Temporary {
     }
 }
 
+/// Registers a temporary directory (a release being built) so that a terminating signal
+/// removes it; [`untrack`] once it is renamed into place or removed.
+pub fn track(dir: &Path) {
+    IN_FLIGHT.lock().unwrap_or_else(|e| e.into_inner()).insert(dir.to_path_buf());
+}
+
+pub fn untrack(dir: &Path) {
+    IN_FLIGHT.lock().unwrap_or_else(|e| e.into_inner()).remove(dir);
+}
+
 /// Removes every temporary in flight (on a terminating signal); returns how many.
 pub fn remove_in_flight() -> usize {
     let set = std::mem::take(&mut *IN_FLIGHT.lock().unwrap_or_else(|e| e.into_inner()));
-    set.iter().filter(|p| std::fs::remove_file(p).is_ok()).count()
+    set.iter().filter(|p| remove_path(p).is_ok()).count()
 }
 
 /// On SIGTERM, SIGINT or SIGHUP: remove the temporaries in flight, say so, and exit with

@@ -98,7 +98,10 @@ pub fn shard_of(episode_id: &str, shards: u32) -> u32 {
     (v % shards as u64) as u32
 }
 
-fn config_hash(stage: &dyn Stage, cfg: &PipelineConfig) -> String {
+/// The hash a stage's manifest entries record for its configuration: what a rerun compares
+/// to decide whether a part is up to date, and what `release` compares to tell whether a
+/// pipeline file is the one that made a dataset.
+pub fn config_hash(stage: &dyn Stage, cfg: &PipelineConfig) -> String {
     let v = serde_json::json!({
         "stage": stage.name().as_str(),
         "tool_version": env!("CARGO_PKG_VERSION"),
@@ -106,6 +109,16 @@ fn config_hash(stage: &dyn Stage, cfg: &PipelineConfig) -> String {
         "config": stage.config(cfg),
     });
     hex::encode(Sha256::digest(v.to_string().as_bytes()))
+}
+
+/// The input fingerprint a manifest entry records, from `name=sha256` of each input part (in
+/// the order of [`Stage::inputs`]): one input gives its sha256, several the sha256 of their list.
+pub fn input_fingerprint(shas: &[String]) -> String {
+    match shas.len() {
+        0 => "none".to_string(),
+        1 => shas[0].split_once('=').map_or(shas[0].as_str(), |(_, sha)| sha).to_string(),
+        _ => hex::encode(Sha256::digest(shas.join(";").as_bytes())),
+    }
 }
 
 /// The shard count a run uses: `--shard`'s, else the pipeline's.
@@ -252,12 +265,7 @@ fn run_stage_unchecked(
             entries.push((name, path.clone(), entry.clone()));
             inputs.push(path);
         }
-        // One input: its sha256; several: the sha256 of their list.
-        let fingerprint = match shas.len() {
-            0 => "none".to_string(),
-            1 => shas[0].split_once('=').expect("name=sha").1.to_string(),
-            _ => hex::encode(Sha256::digest(shas.join(";").as_bytes())),
-        };
+        let fingerprint = input_fingerprint(&shas);
         let output = part_path(root, stage.output(), shard, shards);
         let label = format!("{} {}/{}", stage.name().as_str(), shard, shards);
         if !opts.force {
