@@ -15,6 +15,7 @@ pub mod release;
 pub mod render;
 pub mod report;
 pub mod sim;
+pub mod slurm;
 pub mod stages;
 pub mod stq;
 pub mod world;

@@ -160,6 +160,9 @@ enum Command {
     /// Make an immutable dataset release of an output root: the parts, their manifests, a
     /// release manifest (release.json), a dataset card (README.md) and SHA256SUMS.
     Release(ReleaseArgs),
+    /// Write (and with --submit, submit) a Slurm job array, one task per shard, and a job that
+    /// runs after every task succeeded: it verifies the root and, with --release, releases it.
+    Slurm(SlurmArgs),
     /// Stage `encode`: CLIP patch features placed at their depth (trajectories → feature_cloud).
     Encode(RunArgs),
     /// Stage `targets`: CLIP embeddings of the ground truth of every rendered view (renders → clip_targets).
@@ -216,6 +219,75 @@ struct ReleaseArgs {
     /// Whom to credit for the inputs (papers, datasets), as it should appear on the card.
     #[arg(long, default_value = "")]
     attribution: String,
+}
+
+#[derive(Args)]
+struct SlurmArgs {
+    /// Pipeline TOML file.
+    pipeline: PathBuf,
+    /// Number of shards: one array task each.
+    #[arg(long)]
+    shards: u32,
+    /// Output root all tasks write to (on a file system every node sees).
+    #[arg(long)]
+    out: PathBuf,
+    /// Only these shards, e.g. 1 or 0,3-5 (to rerun failed tasks; the others are already done).
+    #[arg(long)]
+    only_shards: Option<String>,
+    /// sbatch --partition.
+    #[arg(long)]
+    partition: Option<String>,
+    /// sbatch --time (per task), e.g. 02:00:00.
+    #[arg(long)]
+    time: Option<String>,
+    /// sbatch --cpus-per-task; the tasks then run with as many threads.
+    #[arg(long)]
+    cpus_per_task: Option<u32>,
+    /// sbatch --mem (per task), e.g. 8G.
+    #[arg(long)]
+    mem: Option<String>,
+    /// sbatch --account.
+    #[arg(long)]
+    account: Option<String>,
+    /// sbatch --qos.
+    #[arg(long)]
+    qos: Option<String>,
+    /// Any other sbatch option for both jobs, as --sbatch-option=--constraint=avx512 (repeatable).
+    #[arg(long = "sbatch-option", allow_hyphen_values = true)]
+    sbatch_options: Vec<String>,
+    /// Let Slurm requeue preempted tasks; a requeued task resumes after its finished parts.
+    #[arg(long)]
+    requeue: bool,
+    /// Directory for the scripts and logs (default: OUT/_slurm).
+    #[arg(long)]
+    scripts: Option<PathBuf>,
+    /// The unitedvln the jobs run (default: this one).
+    #[arg(long)]
+    unitedvln: Option<PathBuf>,
+    /// After the array, release the root into this directory (needs --name, --version and --licence).
+    #[arg(long, requires_all = ["name", "version", "licence"])]
+    release: Option<PathBuf>,
+    /// With --release: the release's name.
+    #[arg(long)]
+    name: Option<String>,
+    /// With --release: the release's version.
+    #[arg(long)]
+    version: Option<String>,
+    /// With --release: the licence and the inputs' terms.
+    #[arg(long, visible_alias = "license")]
+    licence: Option<String>,
+    /// With --release: whom to credit for the inputs.
+    #[arg(long, default_value = "")]
+    attribution: String,
+    /// With --release: datasets to release, comma-separated (default: all).
+    #[arg(long, value_delimiter = ',')]
+    datasets: Vec<String>,
+    /// With --release: also one DATASET.tar.zst per dataset.
+    #[arg(long)]
+    tar: bool,
+    /// Submit both jobs with sbatch and print their ids (default: only write the scripts).
+    #[arg(long)]
+    submit: bool,
 }
 
 #[derive(Subcommand)]
@@ -470,6 +542,57 @@ fn verify(root: &Path, datasets: &[String], rebuild: bool, scratch: Option<&Path
     Ok(())
 }
 
+fn slurm(a: &SlurmArgs) -> Result<()> {
+    use unitedvln::slurm::{describe, parse_indices, submit, ReleaseJob, SbatchOptions, SlurmPlan};
+    let only = a.only_shards.as_deref().map(|s| parse_indices(s, a.shards)).transpose()?;
+    let release = match &a.release {
+        Some(out) => Some(ReleaseJob {
+            out: out.clone(),
+            // clap's requires_all makes these present with --release.
+            name: a.name.clone().unwrap_or_default(),
+            version: a.version.clone().unwrap_or_default(),
+            licence: a.licence.clone().unwrap_or_default(),
+            attribution: a.attribution.clone(),
+            datasets: a.datasets.clone(),
+            tar: a.tar,
+        }),
+        None => {
+            if a.name.is_some() || a.version.is_some() || a.licence.is_some() || a.tar || !a.datasets.is_empty() {
+                bail!("--name, --version, --licence, --datasets and --tar describe a release: add --release DIR");
+            }
+            None
+        }
+    };
+    let binary = match &a.unitedvln {
+        Some(p) => p.clone(),
+        None => std::env::current_exe().context("finding this unitedvln")?,
+    };
+    let plan = SlurmPlan {
+        pipeline: a.pipeline.clone(),
+        root: a.out.clone(),
+        shards: a.shards,
+        only,
+        sbatch: SbatchOptions {
+            partition: a.partition.clone(),
+            time: a.time.clone(),
+            cpus_per_task: a.cpus_per_task,
+            mem: a.mem.clone(),
+            account: a.account.clone(),
+            qos: a.qos.clone(),
+            extra: a.sbatch_options.clone(),
+            requeue: a.requeue,
+        },
+        release,
+        scripts: a.scripts.clone().unwrap_or_else(|| a.out.join("_slurm")),
+        binary,
+    }
+    .absolute()?;
+    let scripts = plan.write_scripts()?;
+    let ids = if a.submit { Some(submit(&scripts)?) } else { None };
+    print!("{}", describe(&plan, &scripts, ids.as_ref()));
+    Ok(())
+}
+
 /// glibc raises its mmap threshold each time a large buffer is freed (up to 32 MiB), after
 /// which batch-sized buffers come from the heap and stay resident when freed: memory then
 /// creeps up with the number of batches (episodes) though the live data does not. A fixed
@@ -535,6 +658,7 @@ fn main() -> ExitCode {
             verify(root, datasets, *rebuild, scratch.as_deref(), *keep_scratch)
         }
         Command::Release(a) => release(a),
+        Command::Slurm(a) => slurm(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
