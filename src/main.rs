@@ -663,6 +663,12 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
+            // A signal is being handled: what failed is the work it interrupted (a release's
+            // staging directory removed under it); the signal thread says so and exits.
+            let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+            while unitedvln::dataset::temporary::stopping() && std::time::Instant::now() < deadline {
+                std::thread::sleep(std::time::Duration::from_millis(50));
+            }
             eprintln!("error: {e:#}");
             ExitCode::FAILURE
         }

@@ -387,6 +387,36 @@ fn release_refuses_what_it_cannot_vouch_for() {
     run(&a.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(!stale.exists() && leftovers().is_empty(), "{:?}", leftovers());
     run(&["verify", rel.to_str().unwrap()]);
+    // The same with --out a bare name in the working directory.
+    let stale = dir.path().join(format!(".rel2.{}.{dead}.tmp", unitedvln::dataset::temporary::host()));
+    std::fs::create_dir(&stale).unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_unitedvln"))
+        .args(args(Path::new("rel2"), &p))
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    common::ok(&out);
+    assert!(!stale.exists() && dir.path().join("rel2/release.json").is_file());
+
+    // SIGTERM at any moment leaves either no release or a whole one, and no staging directory.
+    for delay_ms in [20, 120, 250, 400] {
+        let out = dir.path().join(format!("rel-killed-{delay_ms}"));
+        let a = args(&out, &p);
+        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_unitedvln"))
+            .args(&a)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(delay_ms));
+        // SAFETY: signals the child this test started.
+        unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
+        child.wait().unwrap();
+        assert!(leftovers().is_empty(), "after SIGTERM at {delay_ms} ms: {:?}", leftovers());
+        if out.exists() {
+            run(&["verify", out.to_str().unwrap()]);
+        }
+    }
 
     // Releases are immutable: an existing directory is never written to.
     let before = common::snapshot(&rel);

@@ -90,13 +90,21 @@ fn stale_reason(host_of: Option<&str>, pid: u32, modified: Option<SystemTime>) -
     })
 }
 
-/// Removes a temporary: a file, or the directory of a release being built.
+/// Removes a temporary: a file, or the directory of a release being built. A directory is
+/// tried a few times: on a signal, the thread still filling it can add a file between
+/// remove_dir_all's listing and its final rmdir.
 fn remove_path(p: &Path) -> std::io::Result<()> {
-    if p.is_dir() {
-        std::fs::remove_dir_all(p)
-    } else {
-        std::fs::remove_file(p)
+    if !p.is_dir() {
+        return std::fs::remove_file(p);
     }
+    let mut result = std::fs::remove_dir_all(p);
+    for _ in 0..10 {
+        if result.is_ok() || !p.exists() {
+            return Ok(());
+        }
+        result = std::fs::remove_dir_all(p);
+    }
+    result
 }
 
 /// Removes the stale temporaries of `target` (same directory, same final name; files, or
@@ -104,6 +112,8 @@ fn remove_path(p: &Path) -> std::io::Result<()> {
 /// root — are left alone.
 pub fn remove_stale(target: &Path) -> usize {
     let (Some(dir), Some(name)) = (target.parent(), target.file_name()) else { return 0 };
+    // A bare name (`release ... --out rel`) has the empty path as its parent.
+    let dir = if dir.as_os_str().is_empty() { Path::new(".") } else { dir };
     let name = name.to_string_lossy();
     let Ok(entries) = std::fs::read_dir(dir) else { return 0 };
     let mut removed = 0;
@@ -198,6 +208,15 @@ pub fn untrack(dir: &Path) {
     IN_FLIGHT.lock().unwrap_or_else(|e| e.into_inner()).remove(dir);
 }
 
+/// Set once a terminating signal is being handled: the process is about to exit, and errors
+/// of the work the signal interrupts (a file whose directory was just removed) are not news.
+static STOPPING: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Whether a terminating signal is being handled (the signal thread exits the process soon).
+pub fn stopping() -> bool {
+    STOPPING.load(std::sync::atomic::Ordering::SeqCst)
+}
+
 /// Removes every temporary in flight (on a terminating signal); returns how many.
 pub fn remove_in_flight() -> usize {
     let set = std::mem::take(&mut *IN_FLIGHT.lock().unwrap_or_else(|e| e.into_inner()));
@@ -216,6 +235,7 @@ pub fn exit_on_signals() -> std::io::Result<()> {
                 SIGINT => "SIGINT",
                 _ => "SIGHUP",
             };
+            STOPPING.store(true, std::sync::atomic::Ordering::SeqCst);
             let n = remove_in_flight();
             eprintln!(
                 "unitedvln: stopped by {name}; removed {n} unfinished temporary file{}. Finished parts are kept: rerun the same command to resume.",
