@@ -217,8 +217,8 @@ struct ReleaseArgs {
     #[arg(long, visible_alias = "license")]
     licence: String,
     /// Whom to credit for the inputs (papers, datasets), as it should appear on the card.
-    #[arg(long, default_value = "")]
-    attribution: String,
+    #[arg(long)]
+    attribution: Option<String>,
 }
 
 #[derive(Args)]
@@ -277,8 +277,8 @@ struct SlurmArgs {
     #[arg(long, visible_alias = "license")]
     licence: Option<String>,
     /// With --release: whom to credit for the inputs.
-    #[arg(long, default_value = "")]
-    attribution: String,
+    #[arg(long)]
+    attribution: Option<String>,
     /// With --release: datasets to release, comma-separated (default: all).
     #[arg(long, value_delimiter = ',')]
     datasets: Vec<String>,
@@ -504,7 +504,7 @@ fn release(a: &ReleaseArgs) -> Result<()> {
         datasets: a.datasets.clone(),
         tar: a.tar,
         licence: a.licence.clone(),
-        attribution: a.attribution.clone(),
+        attribution: a.attribution.clone().unwrap_or_default(),
     };
     print!("{}", unitedvln::release::release(&req)?);
     Ok(())
@@ -552,13 +552,19 @@ fn slurm(a: &SlurmArgs) -> Result<()> {
             name: a.name.clone().unwrap_or_default(),
             version: a.version.clone().unwrap_or_default(),
             licence: a.licence.clone().unwrap_or_default(),
-            attribution: a.attribution.clone(),
+            attribution: a.attribution.clone().unwrap_or_default(),
             datasets: a.datasets.clone(),
             tar: a.tar,
         }),
         None => {
-            if a.name.is_some() || a.version.is_some() || a.licence.is_some() || a.tar || !a.datasets.is_empty() {
-                bail!("--name, --version, --licence, --datasets and --tar describe a release: add --release DIR");
+            if a.name.is_some()
+                || a.version.is_some()
+                || a.licence.is_some()
+                || a.attribution.is_some()
+                || a.tar
+                || !a.datasets.is_empty()
+            {
+                bail!("--name, --version, --licence, --attribution, --datasets and --tar describe a release: add --release DIR");
             }
             None
         }

@@ -367,9 +367,11 @@ impl SlurmPlan {
     /// Writes `shards.sbatch` and `after.sbatch` (and the log directory) under `scripts`.
     pub fn write_scripts(&self) -> Result<Scripts> {
         self.check()?;
-        let cfg = PipelineConfig::load(&self.pipeline)?;
+        let mut cfg = PipelineConfig::load(&self.pipeline)?;
         // What would make every task fail is refused now: a bad setting, missing weights, a
-        // root written with another shard count.
+        // root written with another shard count. Not a missing GPU: the tasks' nodes have
+        // theirs, the machine that submits them often has none.
+        cfg.render.device = crate::render::splat::DeviceChoice::Auto;
         let opts = crate::pipeline::RunOptions { shard: Some((0, self.shards)), ..Default::default() };
         let stages: Vec<&dyn crate::pipeline::Stage> =
             cfg.pipeline.stages.iter().map(|&n| crate::stages::stage(n)).collect();

@@ -20,6 +20,8 @@ const SUBCOMMANDS: &[&str] = &[
     "embed",
     "report",
     "verify",
+    "release",
+    "slurm",
     "inspect",
     "schema list",
     "schema show",
