@@ -1,13 +1,20 @@
 //! Ray casting a 12-view 224² panorama on a mesh of over a million triangles: the default
 //! house exported as PLY with its patterned faces tessellated into 4 cm cells.
 //!
+//! Two timings per thread count: `cast` is the nearest hit of every ray and nothing else (what
+//! `tools/embree_bench.py` times for Embree), `render` is `MeshScene::render_view` (the cast
+//! plus colour lookup and the depth image).
+//!
 //! Also writes the mesh (`mesh.ply`) and the panorama's rays (`rays.f32`: N × 6 float32,
 //! origin then direction) under target/mesh-bench/, for `tools/embree_bench.py` to time
-//! open3d's Embree `RaycastingScene` on the same mesh and rays.
-//! Run with `cargo bench --bench mesh`.
+//! open3d's Embree `RaycastingScene` on the same mesh and rays, and the rendered panorama
+//! (`panorama.bin`: per view the RGB bytes then the depth as little-endian f32) with an FNV-1a
+//! digest, so that two versions of the ray caster can be compared pixel for pixel.
+//! Run with `cargo bench --bench mesh`; `MESH_BENCH_THREADS=1,2` picks the thread counts.
 
 use std::time::Instant;
 
+use rayon::prelude::*;
 use unitedvln::pipeline::PipelineConfig;
 use unitedvln::world::mesh::export::{ply_bytes, ExportOptions};
 use unitedvln::world::mesh::{MeshOptions, MeshScene};
@@ -16,6 +23,10 @@ use unitedvln::world::simulator::{plan_scene, scene_house};
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[v.len() / 2]
+}
+
+fn fnv1a(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf29ce484222325u64, |h, &b| (h ^ b as u64).wrapping_mul(0x100000001b3))
 }
 
 fn main() {
@@ -43,8 +54,9 @@ fn main() {
     );
     assert!(mesh.triangle_count() >= 1_000_000, "the bench needs a mesh of a million triangles or more");
 
-    // The same rays as the renderer, written for the Embree comparison.
+    // The same rays as the renderer (origin, direction in f64), and as f32 for Embree.
     let intr = rig.intrinsics;
+    let mut rays64: Vec<([f64; 3], [f64; 3])> = Vec::new();
     let mut rays: Vec<u8> = Vec::new();
     for v in 0..rig.views {
         let pose = rig.pose(pos, heading, v);
@@ -52,6 +64,7 @@ fn main() {
         for i in 0..intr.height {
             for j in 0..intr.width {
                 let d = pose.rotation * intr.ray_direction(j as f64 + 0.5, i as f64 + 0.5);
+                rays64.push(([o.x, o.y, o.z], [d.x, d.y, d.z]));
                 for x in [o.x, o.y, o.z, d.x, d.y, d.z] {
                     rays.extend_from_slice(&(x as f32).to_le_bytes());
                 }
@@ -59,13 +72,30 @@ fn main() {
         }
     }
     std::fs::write(out.join("rays.f32"), &rays).unwrap();
-    let n_rays = rays.len() / 24;
+    let n_rays = rays64.len();
+    let t_max = rig.max_depth * 1.5 + 1.0;
 
-    let threads = rayon::current_num_threads();
-    for n in [1, threads] {
+    let threads: Vec<usize> = match std::env::var("MESH_BENCH_THREADS") {
+        Ok(s) => s.split(',').map(|n| n.trim().parse().expect("MESH_BENCH_THREADS: thread counts")).collect(),
+        Err(_) => vec![1, rayon::current_num_threads()],
+    };
+    let runs = 5;
+    for n in threads {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(n).build().unwrap();
-        let runs = 5;
-        let times: Vec<f64> = (0..runs)
+        let mut hits = 0;
+        let cast: Vec<f64> = (0..runs)
+            .map(|_| {
+                let t = Instant::now();
+                hits = pool.install(|| {
+                    rays64
+                        .par_chunks(224)
+                        .map(|c| c.iter().filter(|(o, d)| mesh.intersect(*o, *d, 1e-6, t_max).is_some()).count())
+                        .sum::<usize>()
+                });
+                t.elapsed().as_secs_f64()
+            })
+            .collect();
+        let render: Vec<f64> = (0..runs)
             .map(|_| {
                 let t = Instant::now();
                 let views: Vec<_> = (0..rig.views)
@@ -75,14 +105,31 @@ fn main() {
                 t.elapsed().as_secs_f64()
             })
             .collect();
-        let m = median(times);
-        println!(
-            "panorama 12 x {}x{} on {n} thread(s): median {:.1} ms, {:.2} Mrays/s",
-            intr.width,
-            intr.height,
-            m * 1e3,
-            n_rays as f64 / m / 1e6
-        );
+        for (what, times) in [("cast  ", cast), ("render", render)] {
+            let m = median(times);
+            println!(
+                "{what} panorama 12 x {}x{} on {n} thread(s): median {:.1} ms, {:.2} Mrays/s",
+                intr.width,
+                intr.height,
+                m * 1e3,
+                n_rays as f64 / m / 1e6
+            );
+        }
+        println!("{hits} of {n_rays} rays hit within t < {t_max}");
     }
-    println!("wrote {} and {} ({n_rays} rays)", ply.display(), out.join("rays.f32").display());
+
+    let mut image = Vec::new();
+    for v in 0..rig.views {
+        let view = mesh.render_view(&rig.pose(pos, heading, v), &intr, rig.max_depth);
+        image.extend_from_slice(&view.rgb);
+        image.extend(view.depth.iter().flat_map(|d| d.to_le_bytes()));
+    }
+    std::fs::write(out.join("panorama.bin"), &image).unwrap();
+    println!("panorama digest {:016x}", fnv1a(&image));
+    println!(
+        "wrote {}, {} ({n_rays} rays) and {}",
+        ply.display(),
+        out.join("rays.f32").display(),
+        out.join("panorama.bin").display()
+    );
 }
