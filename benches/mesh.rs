@@ -10,7 +10,8 @@
 //! open3d's Embree `RaycastingScene` on the same mesh and rays, and the rendered panorama
 //! (`panorama.bin`: per view the RGB bytes then the depth as little-endian f32) with an FNV-1a
 //! digest, so that two versions of the ray caster can be compared pixel for pixel.
-//! Run with `cargo bench --bench mesh`; `MESH_BENCH_THREADS=1,2` picks the thread counts.
+//! Run with `cargo bench --bench mesh`; `MESH_BENCH_THREADS=1,2` picks the thread counts and
+//! `MESH_BENCH_RUNS` the number of timed runs (5).
 
 use std::time::Instant;
 
@@ -20,9 +21,11 @@ use unitedvln::world::mesh::export::{ply_bytes, ExportOptions};
 use unitedvln::world::mesh::{MeshOptions, MeshScene};
 use unitedvln::world::simulator::{plan_scene, scene_house};
 
-fn median(mut v: Vec<f64>) -> f64 {
+/// (median, minimum): on a shared machine the minimum shows the code's speed with the least
+/// interference, the median what a run gets.
+fn median_min(mut v: Vec<f64>) -> (f64, f64) {
     v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
+    (v[v.len() / 2], v[0])
 }
 
 fn fnv1a(bytes: &[u8]) -> u64 {
@@ -79,7 +82,7 @@ fn main() {
         Ok(s) => s.split(',').map(|n| n.trim().parse().expect("MESH_BENCH_THREADS: thread counts")).collect(),
         Err(_) => vec![1, rayon::current_num_threads()],
     };
-    let runs = 5;
+    let runs: usize = std::env::var("MESH_BENCH_RUNS").map_or(5, |s| s.parse().expect("MESH_BENCH_RUNS: a count"));
     for n in threads {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(n).build().unwrap();
         let mut hits = 0;
@@ -106,12 +109,13 @@ fn main() {
             })
             .collect();
         for (what, times) in [("cast  ", cast), ("render", render)] {
-            let m = median(times);
+            let (m, min) = median_min(times);
             println!(
-                "{what} panorama 12 x {}x{} on {n} thread(s): median {:.1} ms, {:.2} Mrays/s",
+                "{what} panorama 12 x {}x{} on {n} thread(s): median {:.1} ms (min {:.1}) of {runs}, {:.2} Mrays/s",
                 intr.width,
                 intr.height,
                 m * 1e3,
+                min * 1e3,
                 n_rays as f64 / m / 1e6
             );
         }

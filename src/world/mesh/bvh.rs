@@ -3,7 +3,7 @@
 //! The hierarchy is written here rather than taken from a crate: the ray casters we could use
 //! (obvhs, bvh) work in f32, and the mesh worlds are checked against the box ray caster of the
 //! simulator, which works in f64, to 1e-4 relative depth at room scale and exactly on shared
-//! edges. A compact binned-SAH build and a near-first traversal in f64 are ~250 lines.
+//! edges. A binned-SAH build, collapsed into a 4-wide tree, and a near-first traversal.
 //!
 //! Intersection follows Woop, Benthin and Wald, "Watertight Ray/Triangle Intersection"
 //! (JCGT 2013): the triangle is sheared into the ray's frame and tested with 2D edge
@@ -15,6 +15,10 @@
 //!
 //! Box tests are made conservative as in Ize, "Robust BVH Ray Traversal" (JCGT 2013): the
 //! far slab distance is scaled up by a few ulps so rounding never culls a box the ray grazes.
+//! Boxes are stored as f32 rounded outward (each contains its triangles' exact bounds, half
+//! the memory of f64) and tested in f64, so the box test stays the f64 one, only on slightly
+//! larger boxes; the triangle test is always the exact f64 one above. Every triangle the ray
+//! meets in range is therefore found, and the answer is the brute-force loop's exactly.
 
 /// A ray's nearest triangle.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -26,13 +30,33 @@ pub struct MeshHit {
     pub barycentrics: [f64; 3],
 }
 
-/// What the watertight test needs of a ray, computed once per ray.
+/// What the watertight test and the box test need of a ray, computed once per ray.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Ray {
     o: [f64; 3],
     inv: [f64; 3],
     k: [usize; 3],
     shear: [f64; 3],
+    /// Per axis, the row of [`Node4::b`] holding the slab plane the ray enters (min when the
+    /// direction is positive, max when negative) and the one it leaves.
+    near: [usize; 3],
+    far: [usize; 3],
+}
+
+/// A triangle the ray meets, before the divisions by the determinant that only the nearest
+/// one needs.
+#[derive(Debug, Clone, Copy)]
+struct Candidate {
+    t: f64,
+    uvw: [f64; 3],
+    det: f64,
+}
+
+impl Candidate {
+    #[inline]
+    fn barycentrics(&self) -> [f64; 3] {
+        [self.uvw[0] / self.det, self.uvw[1] / self.det, self.uvw[2] / self.det]
+    }
 }
 
 impl Ray {
@@ -52,17 +76,27 @@ impl Ray {
         if d[kz] < 0.0 {
             std::mem::swap(&mut kx, &mut ky);
         }
+        let inv = [1.0 / d[0], 1.0 / d[1], 1.0 / d[2]];
+        // The sign of 1/d, not d: a direction of −0 gives −∞ and enters through the max plane.
+        let negative = |a: usize| inv[a].is_sign_negative() as usize;
         Ray {
             o,
-            inv: [1.0 / d[0], 1.0 / d[1], 1.0 / d[2]],
+            inv,
             k: [kx, ky, kz],
             shear: [d[kx] / d[kz], d[ky] / d[kz], 1.0 / d[kz]],
+            near: std::array::from_fn(|a| a + 3 * negative(a)),
+            far: std::array::from_fn(|a| a + 3 * (1 - negative(a))),
         }
     }
 
     /// Hit parameter and barycentrics of the triangle, when the ray meets it (either side).
     #[inline]
     pub(crate) fn triangle(&self, v0: &[f64; 3], v1: &[f64; 3], v2: &[f64; 3]) -> Option<(f64, [f64; 3])> {
+        self.candidate(v0, v1, v2).map(|c| (c.t, c.barycentrics()))
+    }
+
+    #[inline(always)]
+    fn candidate(&self, v0: &[f64; 3], v1: &[f64; 3], v2: &[f64; 3]) -> Option<Candidate> {
         let [kx, ky, kz] = self.k;
         let [sx, sy, sz] = self.shear;
         let o = &self.o;
@@ -83,31 +117,36 @@ impl Ray {
             return None;
         }
         let t = (u * (sz * a[kz]) + v * (sz * b[kz]) + w * (sz * c[kz])) / det;
-        Some((t, [u / det, v / det, w / det]))
+        Some(Candidate { t, uvw: [u, v, w], det })
     }
 
-    /// Entry parameter into a box, if the ray meets it within [t_min, t_max].
-    #[inline]
-    fn enters(&self, min: &[f64; 3], max: &[f64; 3], t_min: f64, t_max: f64) -> Option<f64> {
-        let mut t0 = t_min;
-        let mut t1 = t_max;
+    /// Entry parameters into a node's four child boxes and which of them the ray meets
+    /// within [t_min, t_max].
+    #[inline(always)]
+    fn enters4(&self, node: &Node4, t_min: f64, t_max: f64) -> ([f64; 4], [bool; 4]) {
+        let mut t0 = [t_min; 4];
+        let mut t1 = [t_max; 4];
         for a in 0..3 {
-            let ta = (min[a] - self.o[a]) * self.inv[a];
-            let tb = (max[a] - self.o[a]) * self.inv[a];
-            let (lo, hi) = if ta < tb { (ta, tb) } else { (tb, ta) };
-            // NaN (0·∞ on a slab plane) falls through max/min and keeps the other bound.
-            t0 = t0.max(lo);
-            t1 = t1.min(hi * ROBUST_FAR);
+            let (o, inv) = (self.o[a], self.inv[a]);
+            let (near, far) = (&node.b[self.near[a]], &node.b[self.far[a]]);
+            for k in 0..4 {
+                let tn = (near[k] as f64 - o) * inv;
+                let tf = (far[k] as f64 - o) * inv * ROBUST_FAR;
+                // Written as selects so a NaN (0·∞: the ray lies in a slab plane) keeps the
+                // other bound, and so they compile to maxpd/minpd.
+                t0[k] = if tn > t0[k] { tn } else { t0[k] };
+                t1[k] = if tf < t1[k] { tf } else { t1[k] };
+            }
         }
-        (t0 <= t1).then_some(t0)
+        (t0, std::array::from_fn(|k| t0[k] <= t1[k]))
     }
 }
 
 /// 1 + 2γ₃ rounded up (Ize 2013): covers the rounding of the slab distances.
 const ROBUST_FAR: f64 = 1.0 + 4.0 * f64::EPSILON;
 
-/// An inner node's children are `first` and `first + 1`; a leaf's triangles are
-/// `order[first..first + count]`.
+/// A node of the binary tree the build makes: an inner node's children are `first` and
+/// `first + 1`; a leaf's triangles are `order[first..first + count]`.
 #[derive(Debug, Clone, Copy)]
 struct Node {
     min: [f64; 3],
@@ -116,16 +155,69 @@ struct Node {
     count: u32,
 }
 
+/// A node of the 4-wide tree the traversal walks: up to four children's boxes side by side,
+/// so one pass of vector arithmetic tests them all. 128 bytes, two cache lines.
+#[derive(Debug, Clone, Copy)]
+#[repr(C, align(64))]
+struct Node4 {
+    /// Rows min x, y, z, max x, y, z; a column per child; f32 rounded outward. An unused
+    /// slot is empty (min +∞, max −∞) and no ray enters it.
+    b: [[f32; 4]; 6],
+    /// An inner child's index in `nodes` (count 0), or a leaf's first triangle in leaf order.
+    child: [u32; 4],
+    /// A leaf's number of triangles; 0 for an inner child or an unused slot.
+    count: [u32; 4],
+}
+
+const EMPTY_NODE4: Node4 = Node4 {
+    b: [
+        [f32::INFINITY; 4],
+        [f32::INFINITY; 4],
+        [f32::INFINITY; 4],
+        [f32::NEG_INFINITY; 4],
+        [f32::NEG_INFINITY; 4],
+        [f32::NEG_INFINITY; 4],
+    ],
+    child: [0; 4],
+    count: [0; 4],
+};
+
+/// The largest f32 at most x.
+fn f32_down(x: f64) -> f32 {
+    let y = x as f32;
+    if y as f64 > x {
+        y.next_down()
+    } else {
+        y
+    }
+}
+
+/// The smallest f32 at least x.
+fn f32_up(x: f64) -> f32 {
+    let y = x as f32;
+    if (y as f64) < x {
+        y.next_up()
+    } else {
+        y
+    }
+}
+
 #[derive(Debug, Clone, Default)]
 pub(crate) struct Bvh {
-    nodes: Vec<Node>,
+    nodes: Vec<Node4>,
+    /// Triangle ids in leaf order: leaves hold ranges of it.
     order: Vec<u32>,
+    /// The corners of `order[k]` at k: a leaf's triangles are read from one contiguous run.
+    corners: Vec<Tri>,
+    /// Exact bounds of every triangle.
+    bounds: Option<([f64; 3], [f64; 3])>,
 }
 
 const BINS: usize = 16;
-/// Beyond this depth a node becomes a leaf, so the traversal stack below never overflows.
+/// Beyond this depth a node becomes a leaf; the 4-wide tree is no deeper than the binary one.
 const MAX_DEPTH: usize = 60;
-const STACK: usize = 64;
+/// A node pops one entry and pushes at most four, on a path of at most MAX_DEPTH + 1 nodes.
+const STACK: usize = 3 * (MAX_DEPTH + 1) + 1;
 /// Leaves at most this large may be kept when no split pays off.
 const MAX_LEAF: usize = 8;
 
@@ -158,217 +250,260 @@ fn grow(lo: &mut [f64; 3], hi: &mut [f64; 3], blo: &[f64; 3], bhi: &[f64; 3]) {
     }
 }
 
+use std::mem::MaybeUninit;
+
 const EMPTY_LO: [f64; 3] = [f64::INFINITY; 3];
 const EMPTY_HI: [f64; 3] = [f64::NEG_INFINITY; 3];
 
+/// Binned SAH build (Wald 2007) of a binary hierarchy over `count` (> 0) triangles given by
+/// `triangle(i)`; the 4-wide one is collapsed from it.
+fn build_binary(count: usize, triangle: impl Fn(usize) -> Tri) -> (Vec<Node>, Vec<u32>) {
+    let bounds: Vec<([f64; 3], [f64; 3])> = (0..count).map(|i| tri_bounds(&triangle(i))).collect();
+    let centre = |i: u32| {
+        let (lo, hi) = &bounds[i as usize];
+        [0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), 0.5 * (lo[2] + hi[2])]
+    };
+    let mut order: Vec<u32> = (0..count as u32).collect();
+    let mut nodes = vec![Node { min: EMPTY_LO, max: EMPTY_HI, first: 0, count: 0 }];
+    // (node, first, count, depth)
+    let mut work = vec![(0usize, 0usize, count, 0usize)];
+    while let Some((node, first, n, depth)) = work.pop() {
+        let (mut lo, mut hi) = (EMPTY_LO, EMPTY_HI);
+        let (mut clo, mut chi) = (EMPTY_LO, EMPTY_HI);
+        for &i in &order[first..first + n] {
+            let (blo, bhi) = &bounds[i as usize];
+            grow(&mut lo, &mut hi, blo, bhi);
+            let c = centre(i);
+            grow(&mut clo, &mut chi, &c, &c);
+        }
+        nodes[node].min = lo;
+        nodes[node].max = hi;
+        let leaf = |nodes: &mut Vec<Node>| {
+            nodes[node].first = first as u32;
+            nodes[node].count = n as u32;
+        };
+        if n <= 2 || depth >= MAX_DEPTH {
+            leaf(&mut nodes);
+            continue;
+        }
+        // Best split over all axes: (cost, axis, bin boundary).
+        let mut best = (f64::INFINITY, usize::MAX, 0usize);
+        for axis in 0..3 {
+            let extent = chi[axis] - clo[axis];
+            if extent <= 0.0 {
+                continue;
+            }
+            let scale = BINS as f64 / extent;
+            let mut bins = [(EMPTY_LO, EMPTY_HI, 0usize); BINS];
+            for &i in &order[first..first + n] {
+                let b = (((centre(i)[axis] - clo[axis]) * scale) as usize).min(BINS - 1);
+                let (blo, bhi) = &bounds[i as usize];
+                grow(&mut bins[b].0, &mut bins[b].1, blo, bhi);
+                bins[b].2 += 1;
+            }
+            // Sweep from the right, then from the left, summing area × count.
+            let mut right_cost = [0.0; BINS];
+            let (mut rlo, mut rhi, mut rn) = (EMPTY_LO, EMPTY_HI, 0usize);
+            for b in (1..BINS).rev() {
+                grow(&mut rlo, &mut rhi, &bins[b].0, &bins[b].1);
+                rn += bins[b].2;
+                right_cost[b] = area(&rlo, &rhi) * rn as f64;
+            }
+            let (mut llo, mut lhi, mut ln) = (EMPTY_LO, EMPTY_HI, 0usize);
+            for b in 1..BINS {
+                grow(&mut llo, &mut lhi, &bins[b - 1].0, &bins[b - 1].1);
+                ln += bins[b - 1].2;
+                if ln == 0 || ln == n {
+                    continue;
+                }
+                let cost = area(&llo, &lhi) * ln as f64 + right_cost[b];
+                if cost < best.0 {
+                    best = (cost, axis, b);
+                }
+            }
+        }
+        let parent_area = area(&lo, &hi);
+        // Traversal costs about as much as one triangle test.
+        let split_cost = 1.0 + best.0 / parent_area.max(f64::MIN_POSITIVE);
+        let no_split = best.1 == usize::MAX;
+        if ((no_split || split_cost >= n as f64) && n <= MAX_LEAF) || (no_split && chi == clo) {
+            // No split pays off, or none separates anything (all centres coincide).
+            leaf(&mut nodes);
+            continue;
+        }
+        let mid = if no_split {
+            // Centres spread but binning found no split: halve along the widest axis.
+            let axis = (0..3).max_by(|&a, &b| (chi[a] - clo[a]).total_cmp(&(chi[b] - clo[b]))).unwrap_or(0);
+            order[first..first + n].sort_by(|&i, &j| centre(i)[axis].total_cmp(&centre(j)[axis]));
+            first + n / 2
+        } else {
+            let (axis, b) = (best.1, best.2);
+            let scale = BINS as f64 / (chi[axis] - clo[axis]);
+            let slice = &mut order[first..first + n];
+            let mut left = 0;
+            for k in 0..slice.len() {
+                let bin = (((centre(slice[k])[axis] - clo[axis]) * scale) as usize).min(BINS - 1);
+                if bin < b {
+                    slice.swap(k, left);
+                    left += 1;
+                }
+            }
+            first + left
+        };
+        let child = nodes.len();
+        nodes.push(Node { min: EMPTY_LO, max: EMPTY_HI, first: 0, count: 0 });
+        nodes.push(Node { min: EMPTY_LO, max: EMPTY_HI, first: 0, count: 0 });
+        nodes[node].first = child as u32;
+        nodes[node].count = 0;
+        work.push((child, first, mid - first, depth + 1));
+        work.push((child + 1, mid, first + n - mid, depth + 1));
+    }
+    (nodes, order)
+}
+
+/// Collapses the binary tree into a 4-wide one: each 4-wide node takes a binary node's
+/// children and keeps opening the inner one of largest surface area until it has four
+/// (the usual greedy collapse), so leaves stay the binary tree's leaves.
+fn collapse(bin: &[Node]) -> Vec<Node4> {
+    let mut nodes = vec![EMPTY_NODE4];
+    let mut work = vec![(0usize, 0usize)];
+    while let Some((b, n4)) = work.pop() {
+        let root = &bin[b];
+        let mut kids: Vec<usize> =
+            if root.count > 0 { vec![b] } else { vec![root.first as usize, root.first as usize + 1] };
+        while kids.len() < 4 {
+            let open = (0..kids.len()).filter(|&k| bin[kids[k]].count == 0).max_by(|&x, &y| {
+                area(&bin[kids[x]].min, &bin[kids[x]].max).total_cmp(&area(&bin[kids[y]].min, &bin[kids[y]].max))
+            });
+            let Some(k) = open else { break };
+            let first = bin[kids[k]].first as usize;
+            kids[k] = first;
+            kids.push(first + 1);
+        }
+        for (slot, &kid) in kids.iter().enumerate() {
+            let node = &bin[kid];
+            for a in 0..3 {
+                nodes[n4].b[a][slot] = f32_down(node.min[a]);
+                nodes[n4].b[a + 3][slot] = f32_up(node.max[a]);
+            }
+            if node.count > 0 {
+                nodes[n4].child[slot] = node.first;
+                nodes[n4].count[slot] = node.count;
+            } else {
+                let child = nodes.len();
+                nodes.push(EMPTY_NODE4);
+                nodes[n4].child[slot] = child as u32;
+                work.push((kid, child));
+            }
+        }
+    }
+    nodes
+}
+
 impl Bvh {
-    /// Binned SAH build (Wald 2007) over triangles given by `vertex(i)`.
+    /// Binned SAH build over triangles given by `triangle(i)`, collapsed to 4-wide nodes.
     pub(crate) fn build(count: usize, triangle: impl Fn(usize) -> Tri) -> Bvh {
         if count == 0 {
             return Bvh::default();
         }
-        let bounds: Vec<([f64; 3], [f64; 3])> = (0..count).map(|i| tri_bounds(&triangle(i))).collect();
-        let centre = |i: u32| {
-            let (lo, hi) = &bounds[i as usize];
-            [0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), 0.5 * (lo[2] + hi[2])]
-        };
-        let mut order: Vec<u32> = (0..count as u32).collect();
-        let mut nodes = vec![Node { min: EMPTY_LO, max: EMPTY_HI, first: 0, count: 0 }];
-        // (node, first, count, depth)
-        let mut work = vec![(0usize, 0usize, count, 0usize)];
-        while let Some((node, first, n, depth)) = work.pop() {
-            let (mut lo, mut hi) = (EMPTY_LO, EMPTY_HI);
-            let (mut clo, mut chi) = (EMPTY_LO, EMPTY_HI);
-            for &i in &order[first..first + n] {
-                let (blo, bhi) = &bounds[i as usize];
-                grow(&mut lo, &mut hi, blo, bhi);
-                let c = centre(i);
-                grow(&mut clo, &mut chi, &c, &c);
-            }
-            nodes[node].min = lo;
-            nodes[node].max = hi;
-            let leaf = |nodes: &mut Vec<Node>| {
-                nodes[node].first = first as u32;
-                nodes[node].count = n as u32;
-            };
-            if n <= 2 || depth >= MAX_DEPTH {
-                leaf(&mut nodes);
-                continue;
-            }
-            // Best split over all axes: (cost, axis, bin boundary).
-            let mut best = (f64::INFINITY, usize::MAX, 0usize);
-            for axis in 0..3 {
-                let extent = chi[axis] - clo[axis];
-                if extent <= 0.0 {
-                    continue;
-                }
-                let scale = BINS as f64 / extent;
-                let mut bins = [(EMPTY_LO, EMPTY_HI, 0usize); BINS];
-                for &i in &order[first..first + n] {
-                    let b = (((centre(i)[axis] - clo[axis]) * scale) as usize).min(BINS - 1);
-                    let (blo, bhi) = &bounds[i as usize];
-                    grow(&mut bins[b].0, &mut bins[b].1, blo, bhi);
-                    bins[b].2 += 1;
-                }
-                // Sweep from the right, then from the left, summing area × count.
-                let mut right_cost = [0.0; BINS];
-                let (mut rlo, mut rhi, mut rn) = (EMPTY_LO, EMPTY_HI, 0usize);
-                for b in (1..BINS).rev() {
-                    grow(&mut rlo, &mut rhi, &bins[b].0, &bins[b].1);
-                    rn += bins[b].2;
-                    right_cost[b] = area(&rlo, &rhi) * rn as f64;
-                }
-                let (mut llo, mut lhi, mut ln) = (EMPTY_LO, EMPTY_HI, 0usize);
-                for b in 1..BINS {
-                    grow(&mut llo, &mut lhi, &bins[b - 1].0, &bins[b - 1].1);
-                    ln += bins[b - 1].2;
-                    if ln == 0 || ln == n {
-                        continue;
-                    }
-                    let cost = area(&llo, &lhi) * ln as f64 + right_cost[b];
-                    if cost < best.0 {
-                        best = (cost, axis, b);
-                    }
-                }
-            }
-            let parent_area = area(&lo, &hi);
-            // Traversal costs about as much as one triangle test.
-            let split_cost = 1.0 + best.0 / parent_area.max(f64::MIN_POSITIVE);
-            let no_split = best.1 == usize::MAX;
-            if ((no_split || split_cost >= n as f64) && n <= MAX_LEAF) || (no_split && chi == clo) {
-                // No split pays off, or none separates anything (all centres coincide).
-                leaf(&mut nodes);
-                continue;
-            }
-            let mid = if no_split {
-                // Centres spread but binning found no split: halve along the widest axis.
-                let axis = (0..3).max_by(|&a, &b| (chi[a] - clo[a]).total_cmp(&(chi[b] - clo[b]))).unwrap_or(0);
-                order[first..first + n].sort_by(|&i, &j| centre(i)[axis].total_cmp(&centre(j)[axis]));
-                first + n / 2
-            } else {
-                let (axis, b) = (best.1, best.2);
-                let scale = BINS as f64 / (chi[axis] - clo[axis]);
-                let slice = &mut order[first..first + n];
-                let mut left = 0;
-                for k in 0..slice.len() {
-                    let bin = (((centre(slice[k])[axis] - clo[axis]) * scale) as usize).min(BINS - 1);
-                    if bin < b {
-                        slice.swap(k, left);
-                        left += 1;
-                    }
-                }
-                first + left
-            };
-            let child = nodes.len();
-            nodes.push(Node { min: EMPTY_LO, max: EMPTY_HI, first: 0, count: 0 });
-            nodes.push(Node { min: EMPTY_LO, max: EMPTY_HI, first: 0, count: 0 });
-            nodes[node].first = child as u32;
-            nodes[node].count = 0;
-            work.push((child, first, mid - first, depth + 1));
-            work.push((child + 1, mid, first + n - mid, depth + 1));
-        }
-        Bvh { nodes, order }
+        let (bin, order) = build_binary(count, &triangle);
+        let nodes = collapse(&bin);
+        let corners = order.iter().map(|&i| triangle(i as usize)).collect();
+        Bvh { nodes, order, corners, bounds: Some((bin[0].min, bin[0].max)) }
     }
 
     /// Nearest hit with t in (t_min, t_max). Equal parameters go to the lower triangle index,
     /// so the answer does not depend on the visiting order.
-    pub(crate) fn intersect(
-        &self,
-        ray: &Ray,
-        t_min: f64,
-        t_max: f64,
-        triangle: impl Fn(u32) -> Tri,
-    ) -> Option<MeshHit> {
-        let mut best: Option<MeshHit> = None;
+    pub(crate) fn intersect(&self, ray: &Ray, t_min: f64, t_max: f64) -> Option<MeshHit> {
+        let mut best: Option<(u32, Candidate)> = None;
         let mut limit = t_max;
-        self.visit(ray, t_min, &mut limit, |i, limit| {
-            let [a, b, c] = triangle(i);
-            if let Some((t, bary)) = ray.triangle(&a, &b, &c) {
-                let closer = t < *limit || (t == *limit && best.is_some_and(|h| i < h.triangle));
+        self.visit(ray, t_min, &mut limit, |k, limit| {
+            let [a, b, c] = &self.corners[k];
+            if let Some(hit) = ray.candidate(a, b, c) {
+                let i = self.order[k];
+                let t = hit.t;
+                let closer = t < *limit || (t == *limit && best.is_some_and(|(j, _)| i < j));
                 if t > t_min && closer {
                     *limit = t;
-                    best = Some(MeshHit { t, triangle: i, barycentrics: bary });
+                    best = Some((i, hit));
                 }
             }
         });
-        best
+        best.map(|(triangle, hit)| MeshHit { t: hit.t, triangle, barycentrics: hit.barycentrics() })
     }
 
     /// Every hit with t in (t_min, t_max), in no particular order.
-    pub(crate) fn all_hits(
-        &self,
-        ray: &Ray,
-        t_min: f64,
-        t_max: f64,
-        triangle: impl Fn(u32) -> Tri,
-        out: &mut Vec<MeshHit>,
-    ) {
+    pub(crate) fn all_hits(&self, ray: &Ray, t_min: f64, t_max: f64, out: &mut Vec<MeshHit>) {
         let mut limit = t_max;
-        self.visit(ray, t_min, &mut limit, |i, limit| {
-            let [a, b, c] = triangle(i);
-            if let Some((t, bary)) = ray.triangle(&a, &b, &c) {
-                if t > t_min && t < *limit {
-                    out.push(MeshHit { t, triangle: i, barycentrics: bary });
+        self.visit(ray, t_min, &mut limit, |k, limit| {
+            let [a, b, c] = &self.corners[k];
+            if let Some(hit) = ray.candidate(a, b, c) {
+                if hit.t > t_min && hit.t < *limit {
+                    out.push(MeshHit { t: hit.t, triangle: self.order[k], barycentrics: hit.barycentrics() });
                 }
             }
         });
     }
 
-    /// Calls `test(triangle, limit)` for the triangles of every leaf the ray enters before
-    /// `limit`, nearer children first; `test` may lower `limit`.
-    #[inline]
-    fn visit(&self, ray: &Ray, t_min: f64, limit: &mut f64, mut test: impl FnMut(u32, &mut f64)) {
-        let Some(root) = self.nodes.first() else { return };
+    /// Calls `test(k, limit)` for the triangles (by leaf-order position k) of every leaf the
+    /// ray enters before `limit`, nearer boxes first; `test` may lower `limit`.
+    #[inline(always)]
+    fn visit(&self, ray: &Ray, t_min: f64, limit: &mut f64, mut test: impl FnMut(usize, &mut f64)) {
+        if self.nodes.is_empty() {
+            return;
+        }
         // Boxes are tested against a limit a few ulps long, so a triangle hit an ulp nearer
         // than the current one (two triangles meeting at an edge) is never culled by the
         // rounding of its box's entry distance.
         let reach = |l: f64| l + l.abs() * (4.0 * f64::EPSILON);
-        let Some(t0) = ray.enters(&root.min, &root.max, t_min, reach(*limit)) else { return };
-        let mut stack = [(0u32, 0.0f64); STACK];
-        stack[0] = (0, t0);
+        // (child, count, entry) as in Node4; the root's box is its children's. Left
+        // uninitialised: filling 3 kB per ray cost 7 % of the cast.
+        let mut stack = [const { MaybeUninit::<(u32, u32, f64)>::uninit() }; STACK];
+        stack[0].write((0, 0, t_min));
         let mut sp = 1;
         while sp > 0 {
             sp -= 1;
-            let (id, entry) = stack[sp];
+            // SAFETY: entries below sp were written (by the line above or the pushes below).
+            let (child, count, entry) = unsafe { stack[sp].assume_init() };
             if entry > reach(*limit) {
                 continue;
             }
-            let node = &self.nodes[id as usize];
-            if node.count > 0 {
-                let (first, n) = (node.first as usize, node.count as usize);
-                for &i in &self.order[first..first + n] {
-                    test(i, limit);
+            if count > 0 {
+                for k in child as usize..(child + count) as usize {
+                    test(k, limit);
                 }
                 continue;
             }
-            let (l, r) = (node.first, node.first + 1);
-            let (ln, rn) = (&self.nodes[l as usize], &self.nodes[r as usize]);
-            let tl = ray.enters(&ln.min, &ln.max, t_min, reach(*limit));
-            let tr = ray.enters(&rn.min, &rn.max, t_min, reach(*limit));
-            match (tl, tr) {
-                (Some(a), Some(b)) => {
-                    let (near, far) = if a <= b { ((l, a), (r, b)) } else { ((r, b), (l, a)) };
-                    stack[sp] = far;
-                    stack[sp + 1] = near;
-                    sp += 2;
+            let node = &self.nodes[child as usize];
+            let (t0, hit) = ray.enters4(node, t_min, reach(*limit));
+            // Push the children met, farthest first, so the nearest is popped next.
+            let mut met = [(0u32, 0u32, 0.0f64); 4];
+            let mut m = 0;
+            for k in 0..4 {
+                if hit[k] {
+                    let e = (node.child[k], node.count[k], t0[k]);
+                    let mut j = m;
+                    while j > 0 && met[j - 1].2 < e.2 {
+                        met[j] = met[j - 1];
+                        j -= 1;
+                    }
+                    met[j] = e;
+                    m += 1;
                 }
-                (Some(a), None) => {
-                    stack[sp] = (l, a);
-                    sp += 1;
-                }
-                (None, Some(b)) => {
-                    stack[sp] = (r, b);
-                    sp += 1;
-                }
-                (None, None) => {}
+            }
+            // One at a time: a copy of m entries would be a call to memcpy.
+            for e in &met[..m] {
+                stack[sp].write(*e);
+                sp += 1;
             }
         }
     }
 
     pub(crate) fn bounds(&self) -> Option<([f64; 3], [f64; 3])> {
-        self.nodes.first().map(|n| (n.min, n.max))
+        self.bounds
     }
 
+    /// Nodes of the 4-wide tree.
     pub(crate) fn node_count(&self) -> usize {
         self.nodes.len()
     }

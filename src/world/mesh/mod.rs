@@ -324,7 +324,7 @@ impl MeshScene {
     /// Nearest triangle along `o + t d` with t in (t_min, t_max), either side facing the ray
     /// (scans do not wind their triangles consistently). Equal t goes to the lower index.
     pub fn intersect(&self, o: [f64; 3], d: [f64; 3], t_min: f64, t_max: f64) -> Option<MeshHit> {
-        self.bvh.intersect(&bvh::Ray::new(o, d), t_min, t_max, |i| corners(&self.data, i))
+        self.bvh.intersect(&bvh::Ray::new(o, d), t_min, t_max)
     }
 
     /// The same answer as [`MeshScene::intersect`] by testing every triangle (for tests).
@@ -335,7 +335,7 @@ impl MeshScene {
     /// Every triangle the ray meets with t in (t_min, t_max), sorted by t then triangle.
     pub fn hits_along(&self, o: [f64; 3], d: [f64; 3], t_min: f64, t_max: f64) -> Vec<MeshHit> {
         let mut out = Vec::new();
-        self.bvh.all_hits(&bvh::Ray::new(o, d), t_min, t_max, |i| corners(&self.data, i), &mut out);
+        self.bvh.all_hits(&bvh::Ray::new(o, d), t_min, t_max, &mut out);
         out.sort_by(|a, b| a.t.total_cmp(&b.t).then(a.triangle.cmp(&b.triangle)));
         out
     }

@@ -199,3 +199,103 @@ fn ascii_ply_with_float_vertex_colours_and_a_quad_face() {
     let c = scene.colour_at(&hit);
     assert!(c[1] > 0.99 && c[0] < 0.01, "{c:?}");
 }
+
+/// A floor of 2·n² triangles over an n×n grid of unit cells at y = 0, vertices on integer
+/// coordinates: shared edges and vertices everywhere, and box faces on the grid lines.
+fn grid_floor(n: u32) -> MeshScene {
+    let mut positions = Vec::new();
+    for z in 0..=n {
+        for x in 0..=n {
+            positions.push([x as f64, 0.0, z as f64]);
+        }
+    }
+    let v = |x: u32, z: u32| z * (n + 1) + x;
+    let mut triangles = Vec::new();
+    for z in 0..n {
+        for x in 0..n {
+            triangles.push([v(x, z), v(x, z + 1), v(x + 1, z)]);
+            triangles.push([v(x + 1, z), v(x, z + 1), v(x + 1, z + 1)]);
+        }
+    }
+    scene_of(positions, triangles)
+}
+
+#[test]
+fn an_axis_parallel_ray_along_box_faces_does_not_fall_through() {
+    // Straight down onto grid lines and grid vertices: the ray lies in the planes of the
+    // boxes' faces (0·∞ in the slab test) and must still enter them.
+    let scene = grid_floor(16);
+    for x in 0..=16 {
+        for z in [0.0, 0.5, 3.0, 7.25, 16.0] {
+            for (o, d) in [([x as f64, 1.0, z], [0.0, -1.0, 0.0]), ([z, 2.0, x as f64], [0.0, -1.0, 0.0])] {
+                let hit = scene.intersect(o, d, 0.0, 10.0);
+                assert_eq!(hit.map(|h| h.t), Some(o[1]), "a ray from {o:?} straight down fell through");
+                assert_eq!(hit.map(|h| h.triangle), scene.intersect_brute_force(o, d, 0.0, 10.0).map(|h| h.triangle));
+            }
+        }
+    }
+}
+
+/// Every hit by testing every triangle, sorted as [`MeshScene::hits_along`] sorts them.
+fn all_hits_brute_force(scene: &MeshScene, o: [f64; 3], d: [f64; 3], t_min: f64, t_max: f64) -> Vec<MeshHit> {
+    let ray = bvh::Ray::new(o, d);
+    let mut out: Vec<MeshHit> = (0..scene.triangle_count() as u32)
+        .filter_map(|i| {
+            let [a, b, c] = scene.triangle(i);
+            let (t, barycentrics) = ray.triangle(&a, &b, &c)?;
+            (t > t_min && t < t_max).then_some(MeshHit { t, triangle: i, barycentrics })
+        })
+        .collect();
+    out.sort_by(|a, b| a.t.total_cmp(&b.t).then(a.triangle.cmp(&b.triangle)));
+    out
+}
+
+/// The hierarchy's answers are the brute-force loop's exactly: the same nearest triangle,
+/// bit for bit the same t and barycentrics (the same test on the same vertices), and the same
+/// set of hits along a ray, on soups (overlapping triangles), on a grid floor (shared edges,
+/// ties between neighbours) and on both at once; rays in random directions, axis-parallel
+/// ones (zero direction components) and ones aimed at vertices and edges.
+#[test]
+fn hierarchy_answers_are_exactly_the_brute_force_loops() {
+    let mut rng = ChaCha8Rng::seed_from_u64(2024);
+    let grid = grid_floor(24);
+    let mut mixed = random_soup(77, 3000).data().clone();
+    let g = grid.data();
+    let base = mixed.positions.len() as u32;
+    mixed.positions.extend(g.positions.iter().map(|p| [p[0] - 12.0, p[1] - 1.0, p[2] - 12.0]));
+    mixed.triangles.extend(g.triangles.iter().map(|t| t.map(|i| i + base)));
+    mixed.triangle_materials.resize(mixed.triangles.len(), 0);
+    let scenes = [random_soup(5, 5000), grid, MeshScene::new(mixed).unwrap()];
+    for (s, scene) in scenes.iter().enumerate() {
+        let (lo, hi) = scene.bounds().unwrap();
+        let mut hits = 0;
+        for r in 0..4000 {
+            let o: [f64; 3] = std::array::from_fn(|a| rng.random_range(lo[a] - 2.0..hi[a] + 2.0));
+            let d: [f64; 3] = match r % 4 {
+                // Axis-parallel, from a grid-line origin.
+                0 => {
+                    let mut d = [0.0; 3];
+                    d[rng.random_range(0..3)] = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
+                    d
+                }
+                // Towards a vertex or an edge's midpoint.
+                1 => {
+                    let [a, b, _] = scene.triangle(rng.random_range(0..scene.triangle_count() as u32));
+                    let w = [0.0, 0.5][rng.random_range(0..2)];
+                    std::array::from_fn(|k| a[k] + w * (b[k] - a[k]) - o[k])
+                }
+                _ => std::array::from_fn(|_| rng.random_range(-1.0..1.0)),
+            };
+            let o = if r % 4 == 0 { o.map(|x| x.round()) } else { o };
+            let t_max = [f64::INFINITY, 8.0][r % 2];
+            let fast = scene.intersect(o, d, 1e-9, t_max);
+            let slow = scene.intersect_brute_force(o, d, 1e-9, t_max);
+            assert_eq!(fast, slow, "scene {s}, ray {r}: {o:?} + t {d:?}");
+            hits += fast.is_some() as usize;
+            if r % 8 == 0 {
+                assert_eq!(scene.hits_along(o, d, 1e-9, t_max), all_hits_brute_force(scene, o, d, 1e-9, t_max));
+            }
+        }
+        assert!(hits > 800, "scene {s}: only {hits} rays hit: the test shoots past the scene");
+    }
+}
