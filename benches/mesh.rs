@@ -28,6 +28,14 @@ fn median_min(mut v: Vec<f64>) -> (f64, f64) {
     (v[v.len() / 2], v[0])
 }
 
+/// CPU time of the calling thread in seconds, from Linux's schedstat (0 elsewhere).
+fn thread_cpu() -> f64 {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()
+        .and_then(|s| s.split_whitespace().next()?.parse::<u64>().ok())
+        .map_or(0.0, |ns| ns as f64 * 1e-9)
+}
+
 fn fnv1a(bytes: &[u8]) -> u64 {
     bytes.iter().fold(0xcbf29ce484222325u64, |h, &b| (h ^ b as u64).wrapping_mul(0x100000001b3))
 }
@@ -86,37 +94,42 @@ fn main() {
     for n in threads {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(n).build().unwrap();
         let mut hits = 0;
-        let cast: Vec<f64> = (0..runs)
-            .map(|_| {
-                let t = Instant::now();
-                hits = pool.install(|| {
-                    rays64
-                        .par_chunks(224)
-                        .map(|c| c.iter().filter(|(o, d)| mesh.intersect(*o, *d, 1e-6, t_max).is_some()).count())
-                        .sum::<usize>()
-                });
-                t.elapsed().as_secs_f64()
-            })
-            .collect();
-        let render: Vec<f64> = (0..runs)
-            .map(|_| {
-                let t = Instant::now();
-                let views: Vec<_> = (0..rig.views)
-                    .map(|v| pool.install(|| mesh.render_view(&rig.pose(pos, heading, v), &intr, rig.max_depth)))
-                    .collect();
-                std::hint::black_box(views);
-                t.elapsed().as_secs_f64()
-            })
-            .collect();
-        for (what, times) in [("cast  ", cast), ("render", render)] {
+        // CPU time of the pool's threads: on a machine shared with other work, wall time
+        // includes the time they waited for a core.
+        let pool_cpu = || pool.broadcast(|_| thread_cpu()).iter().sum::<f64>();
+        let (mut cast, mut cast_cpu) = (Vec::new(), Vec::new());
+        for _ in 0..runs {
+            let (t, cpu) = (Instant::now(), pool_cpu());
+            hits = pool.install(|| {
+                rays64
+                    .par_chunks(224)
+                    .map(|c| c.iter().filter(|(o, d)| mesh.intersect(*o, *d, 1e-6, t_max).is_some()).count())
+                    .sum::<usize>()
+            });
+            cast.push(t.elapsed().as_secs_f64());
+            cast_cpu.push(pool_cpu() - cpu);
+        }
+        let (mut render, mut render_cpu) = (Vec::new(), Vec::new());
+        for _ in 0..runs {
+            let (t, cpu) = (Instant::now(), pool_cpu());
+            let views: Vec<_> = (0..rig.views)
+                .map(|v| pool.install(|| mesh.render_view(&rig.pose(pos, heading, v), &intr, rig.max_depth)))
+                .collect();
+            std::hint::black_box(views);
+            render.push(t.elapsed().as_secs_f64());
+            render_cpu.push(pool_cpu() - cpu);
+        }
+        for (what, times, cpu) in [("cast  ", cast, cast_cpu), ("render", render, render_cpu)] {
             let (m, min) = median_min(times);
             println!(
-                "{what} panorama 12 x {}x{} on {n} thread(s): median {:.1} ms (min {:.1}) of {runs}, {:.2} Mrays/s",
+                "{what} panorama 12 x {}x{} on {n} thread(s): median {:.1} ms (min {:.1}) of {runs}, {:.2} Mrays/s, \
+                 CPU median {:.1} ms",
                 intr.width,
                 intr.height,
                 m * 1e3,
                 min * 1e3,
-                n_rays as f64 / m / 1e6
+                n_rays as f64 / m / 1e6,
+                median_min(cpu).0 * 1e3
             );
         }
         println!("{hits} of {n_rays} rays hit within t < {t_max}");

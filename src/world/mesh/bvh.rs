@@ -163,10 +163,10 @@ struct Node4 {
     /// Rows min x, y, z, max x, y, z; a column per child; f32 rounded outward. An unused
     /// slot is empty (min +∞, max −∞) and no ray enters it.
     b: [[f32; 4]; 6],
-    /// An inner child's index in `nodes` (count 0), or a leaf's first triangle in leaf order.
-    child: [u32; 4],
-    /// A leaf's number of triangles; 0 for an inner child or an unused slot.
-    count: [u32; 4],
+    /// Low 32 bits: an inner child's index in `nodes`, or a leaf's first triangle in leaf
+    /// order; high 32 bits: a leaf's number of triangles, 0 for an inner child or an unused
+    /// slot.
+    link: [u64; 4],
 }
 
 const EMPTY_NODE4: Node4 = Node4 {
@@ -178,8 +178,7 @@ const EMPTY_NODE4: Node4 = Node4 {
         [f32::NEG_INFINITY; 4],
         [f32::NEG_INFINITY; 4],
     ],
-    child: [0; 4],
-    count: [0; 4],
+    link: [0; 4],
 };
 
 /// The largest f32 at most x.
@@ -216,7 +215,8 @@ pub(crate) struct Bvh {
 const BINS: usize = 16;
 /// Beyond this depth a node becomes a leaf; the 4-wide tree is no deeper than the binary one.
 const MAX_DEPTH: usize = 60;
-/// A node pops one entry and pushes at most four, on a path of at most MAX_DEPTH + 1 nodes.
+/// A node pushes at most three children and goes on into the fourth, on a path of at most
+/// MAX_DEPTH + 1 nodes.
 const STACK: usize = 3 * (MAX_DEPTH + 1) + 1;
 /// Leaves at most this large may be kept when no split pays off.
 const MAX_LEAF: usize = 8;
@@ -387,12 +387,11 @@ fn collapse(bin: &[Node]) -> Vec<Node4> {
                 nodes[n4].b[a + 3][slot] = f32_up(node.max[a]);
             }
             if node.count > 0 {
-                nodes[n4].child[slot] = node.first;
-                nodes[n4].count[slot] = node.count;
+                nodes[n4].link[slot] = node.first as u64 | (node.count as u64) << 32;
             } else {
                 let child = nodes.len();
                 nodes.push(EMPTY_NODE4);
-                nodes[n4].child[slot] = child as u32;
+                nodes[n4].link[slot] = child as u64;
                 work.push((kid, child));
             }
         }
@@ -415,6 +414,26 @@ impl Bvh {
     /// Nearest hit with t in (t_min, t_max). Equal parameters go to the lower triangle index,
     /// so the answer does not depend on the visiting order.
     pub(crate) fn intersect(&self, ray: &Ray, t_min: f64, t_max: f64) -> Option<MeshHit> {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has the feature the function was compiled for.
+            return unsafe { self.intersect_avx2(ray, t_min, t_max) };
+        }
+        self.nearest(ray, t_min, t_max)
+    }
+
+    /// [`Bvh::nearest`] compiled for AVX2, where the four boxes' f64 slab distances fit one
+    /// register instead of two. The same operations in the same order: the same bits.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn intersect_avx2(&self, ray: &Ray, t_min: f64, t_max: f64) -> Option<MeshHit> {
+        self.nearest(ray, t_min, t_max)
+    }
+
+    /// [`Bvh::intersect`] for the baseline instruction set (tests call it to check that
+    /// build where the CPU has AVX2).
+    #[inline(always)]
+    pub(crate) fn nearest(&self, ray: &Ray, t_min: f64, t_max: f64) -> Option<MeshHit> {
         let mut best: Option<(u32, Candidate)> = None;
         let mut limit = t_max;
         self.visit(ray, t_min, &mut limit, |k, limit| {
@@ -456,45 +475,63 @@ impl Bvh {
         // than the current one (two triangles meeting at an edge) is never culled by the
         // rounding of its box's entry distance.
         let reach = |l: f64| l + l.abs() * (4.0 * f64::EPSILON);
-        // (child, count, entry) as in Node4; the root's box is its children's. Left
-        // uninitialised: filling 3 kB per ray cost 7 % of the cast.
-        let mut stack = [const { MaybeUninit::<(u32, u32, f64)>::uninit() }; STACK];
-        stack[0].write((0, 0, t_min));
-        let mut sp = 1;
-        while sp > 0 {
-            sp -= 1;
-            // SAFETY: entries below sp were written (by the line above or the pushes below).
-            let (child, count, entry) = unsafe { stack[sp].assume_init() };
-            if entry > reach(*limit) {
-                continue;
-            }
+        // Entry parameters and links of the boxes still to visit, in separate arrays so each
+        // load reads what one store wrote (a 16-byte load of two 8-byte stores stalls). Left
+        // uninitialised: filling them for every ray cost 7 % of the cast.
+        let mut stack_t = [const { MaybeUninit::<f64>::uninit() }; STACK];
+        let mut stack_link = [const { MaybeUninit::<u64>::uninit() }; STACK];
+        let mut sp = 0;
+        // The root's box is its children's.
+        let mut link = 0u64;
+        'visit: loop {
+            let (child, count) = (link as u32 as usize, (link >> 32) as usize);
             if count > 0 {
-                for k in child as usize..(child + count) as usize {
+                for k in child..child + count {
                     test(k, limit);
                 }
-                continue;
-            }
-            let node = &self.nodes[child as usize];
-            let (t0, hit) = ray.enters4(node, t_min, reach(*limit));
-            // Push the children met, farthest first, so the nearest is popped next.
-            let mut met = [(0u32, 0u32, 0.0f64); 4];
-            let mut m = 0;
-            for k in 0..4 {
-                if hit[k] {
-                    let e = (node.child[k], node.count[k], t0[k]);
-                    let mut j = m;
-                    while j > 0 && met[j - 1].2 < e.2 {
-                        met[j] = met[j - 1];
-                        j -= 1;
+            } else {
+                let node = &self.nodes[child];
+                let (t0, hit) = ray.enters4(node, t_min, reach(*limit));
+                // The children met, farthest first.
+                let mut keys = [0.0f64; 4];
+                let mut links = [0u64; 4];
+                let mut m = 0;
+                for k in 0..4 {
+                    // Link 0 (the root) marks an unused slot: its empty box is never entered
+                    // by a ray of numbers, but one with a NaN would loop back to the root.
+                    if hit[k] && node.link[k] != 0 {
+                        let mut j = m;
+                        while j > 0 && keys[j - 1] < t0[k] {
+                            keys[j] = keys[j - 1];
+                            links[j] = links[j - 1];
+                            j -= 1;
+                        }
+                        keys[j] = t0[k];
+                        links[j] = node.link[k];
+                        m += 1;
                     }
-                    met[j] = e;
-                    m += 1;
+                }
+                if m > 0 {
+                    // Into the nearest now; the others wait, nearer ones on top.
+                    for j in 0..m - 1 {
+                        stack_t[sp].write(keys[j]);
+                        stack_link[sp].write(links[j]);
+                        sp += 1;
+                    }
+                    link = links[m - 1];
+                    continue 'visit;
                 }
             }
-            // One at a time: a copy of m entries would be a call to memcpy.
-            for e in &met[..m] {
-                stack[sp].write(*e);
-                sp += 1;
+            loop {
+                if sp == 0 {
+                    return;
+                }
+                sp -= 1;
+                // SAFETY: entries below sp were written by the pushes above.
+                if unsafe { stack_t[sp].assume_init() } <= reach(*limit) {
+                    link = unsafe { stack_link[sp].assume_init() };
+                    continue 'visit;
+                }
             }
         }
     }

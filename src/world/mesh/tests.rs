@@ -291,6 +291,7 @@ fn hierarchy_answers_are_exactly_the_brute_force_loops() {
             let fast = scene.intersect(o, d, 1e-9, t_max);
             let slow = scene.intersect_brute_force(o, d, 1e-9, t_max);
             assert_eq!(fast, slow, "scene {s}, ray {r}: {o:?} + t {d:?}");
+            assert_eq!(scene.bvh.nearest(&bvh::Ray::new(o, d), 1e-9, t_max), slow, "baseline build");
             hits += fast.is_some() as usize;
             if r % 8 == 0 {
                 assert_eq!(scene.hits_along(o, d, 1e-9, t_max), all_hits_brute_force(scene, o, d, 1e-9, t_max));
