@@ -434,40 +434,22 @@ impl Bvh {
     /// build where the CPU has AVX2).
     #[inline(always)]
     pub(crate) fn nearest(&self, ray: &Ray, t_min: f64, t_max: f64) -> Option<MeshHit> {
-        let mut best: Option<(u32, Candidate)> = None;
-        let mut limit = t_max;
-        self.visit(ray, t_min, &mut limit, |k, limit| {
-            let [a, b, c] = &self.corners[k];
-            if let Some(hit) = ray.candidate(a, b, c) {
-                let i = self.order[k];
-                let t = hit.t;
-                let closer = t < *limit || (t == *limit && best.is_some_and(|(j, _)| i < j));
-                if t > t_min && closer {
-                    *limit = t;
-                    best = Some((i, hit));
-                }
-            }
-        });
-        best.map(|(triangle, hit)| MeshHit { t: hit.t, triangle, barycentrics: hit.barycentrics() })
+        let mut nearest = Nearest { ray, t_min, best: None };
+        self.visit(ray, t_min, t_max, &mut nearest);
+        nearest.best.map(|(triangle, hit)| MeshHit { t: hit.t, triangle, barycentrics: hit.barycentrics() })
     }
 
     /// Every hit with t in (t_min, t_max), in no particular order.
     pub(crate) fn all_hits(&self, ray: &Ray, t_min: f64, t_max: f64, out: &mut Vec<MeshHit>) {
-        let mut limit = t_max;
-        self.visit(ray, t_min, &mut limit, |k, limit| {
-            let [a, b, c] = &self.corners[k];
-            if let Some(hit) = ray.candidate(a, b, c) {
-                if hit.t > t_min && hit.t < *limit {
-                    out.push(MeshHit { t: hit.t, triangle: self.order[k], barycentrics: hit.barycentrics() });
-                }
-            }
-        });
+        self.visit(ray, t_min, t_max, &mut AllHits { ray, t_min, out });
     }
 
-    /// Calls `test(k, limit)` for the triangles (by leaf-order position k) of every leaf the
-    /// ray enters before `limit`, nearer boxes first; `test` may lower `limit`.
+    /// Calls `leaf.test` for the triangles (by leaf-order position) of every leaf the ray
+    /// enters before the limit, nearer boxes first; the test may lower the limit.
     #[inline(always)]
-    fn visit(&self, ray: &Ray, t_min: f64, limit: &mut f64, mut test: impl FnMut(usize, &mut f64)) {
+    fn visit(&self, ray: &Ray, t_min: f64, t_max: f64, leaf: &mut impl Leaf) {
+        let mut limit = t_max;
+        let limit = &mut limit;
         if self.nodes.is_empty() {
             return;
         }
@@ -487,7 +469,7 @@ impl Bvh {
             let (child, count) = (link as u32 as usize, (link >> 32) as usize);
             if count > 0 {
                 for k in child..child + count {
-                    test(k, limit);
+                    leaf.test(self, k, limit);
                 }
             } else {
                 let node = &self.nodes[child];
@@ -543,6 +525,55 @@ impl Bvh {
     /// Nodes of the 4-wide tree.
     pub(crate) fn node_count(&self) -> usize {
         self.nodes.len()
+    }
+}
+
+/// What the traversal does with a leaf's triangles: a trait rather than a closure so the test
+/// is inlined into the traversal loop (a closure was left out of line, 15 % of the cast).
+trait Leaf {
+    /// Tests the triangle at leaf-order position k; may lower `limit`.
+    fn test(&mut self, bvh: &Bvh, k: usize, limit: &mut f64);
+}
+
+/// The nearest hit; equal t goes to the lower triangle index.
+struct Nearest<'a> {
+    ray: &'a Ray,
+    t_min: f64,
+    best: Option<(u32, Candidate)>,
+}
+
+impl Leaf for Nearest<'_> {
+    #[inline(always)]
+    fn test(&mut self, bvh: &Bvh, k: usize, limit: &mut f64) {
+        let [a, b, c] = &bvh.corners[k];
+        if let Some(hit) = self.ray.candidate(a, b, c) {
+            let i = bvh.order[k];
+            let t = hit.t;
+            let closer = t < *limit || (t == *limit && self.best.is_some_and(|(j, _)| i < j));
+            if t > self.t_min && closer {
+                *limit = t;
+                self.best = Some((i, hit));
+            }
+        }
+    }
+}
+
+/// Every hit in range.
+struct AllHits<'a> {
+    ray: &'a Ray,
+    t_min: f64,
+    out: &'a mut Vec<MeshHit>,
+}
+
+impl Leaf for AllHits<'_> {
+    #[inline(always)]
+    fn test(&mut self, bvh: &Bvh, k: usize, limit: &mut f64) {
+        let [a, b, c] = &bvh.corners[k];
+        if let Some(hit) = self.ray.candidate(a, b, c) {
+            if hit.t > self.t_min && hit.t < *limit {
+                self.out.push(MeshHit { t: hit.t, triangle: bvh.order[k], barycentrics: hit.barycentrics() });
+            }
+        }
     }
 }
 

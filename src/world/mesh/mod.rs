@@ -391,22 +391,35 @@ impl MeshScene {
         }
         let o = pose.translation;
         let o = [o.x, o.y, o.z];
-        rgb.par_chunks_mut(w * 3).zip(depth.par_chunks_mut(w)).enumerate().for_each(|(i, (rgb_row, depth_row))| {
-            for j in 0..w {
-                // Camera z = 1, so the hit parameter is the planar depth.
-                let d = pose.rotation * intr.ray_direction(j as f64 + 0.5, i as f64 + 0.5);
-                if let Some(hit) = self.intersect(o, [d.x, d.y, d.z], 1e-6, max_depth * 1.5 + 1.0) {
-                    let c = self.colour_at(&hit);
-                    for k in 0..3 {
-                        rgb_row[3 * j + k] = (c[k].clamp(0.0, 1.0) * 255.0).round() as u8;
+        // Bands of TILE rows in parallel, each traced in TILE × TILE tiles: neighbouring rays
+        // walk mostly the same nodes, and a tile's share of the tree stays in cache.
+        let band = |(b, (rgb_band, depth_band)): (usize, (&mut [u8], &mut [f32]))| {
+            let rows = depth_band.len() / w;
+            for j0 in (0..w).step_by(TILE) {
+                for r in 0..rows {
+                    let i = b * TILE + r;
+                    for j in j0..(j0 + TILE).min(w) {
+                        // Camera z = 1, so the hit parameter is the planar depth.
+                        let d = pose.rotation * intr.ray_direction(j as f64 + 0.5, i as f64 + 0.5);
+                        if let Some(hit) = self.intersect(o, [d.x, d.y, d.z], 1e-6, max_depth * 1.5 + 1.0) {
+                            let c = self.colour_at(&hit);
+                            let px = r * w + j;
+                            for k in 0..3 {
+                                rgb_band[3 * px + k] = (c[k].clamp(0.0, 1.0) * 255.0).round() as u8;
+                            }
+                            depth_band[px] = if hit.t <= max_depth { hit.t as f32 } else { 0.0 };
+                        }
                     }
-                    depth_row[j] = if hit.t <= max_depth { hit.t as f32 } else { 0.0 };
                 }
             }
-        });
+        };
+        rgb.par_chunks_mut(w * 3 * TILE).zip(depth.par_chunks_mut(w * TILE)).enumerate().for_each(band);
         View { rgb, depth }
     }
 }
+
+/// Side of the square tiles [`MeshScene::render_view`] traces rays in.
+const TILE: usize = 8;
 
 #[inline]
 fn corners(d: &MeshData, triangle: u32) -> [[f64; 3]; 3] {
