@@ -218,6 +218,8 @@ const MAX_DEPTH: usize = 60;
 /// A node pushes at most three children and goes on into the fourth, on a path of at most
 /// MAX_DEPTH + 1 nodes.
 const STACK: usize = 3 * (MAX_DEPTH + 1) + 1;
+/// Cost of visiting a node in the SAH, in triangle tests.
+const TRAVERSAL_COST: f64 = 2.0;
 /// Leaves at most this large may be kept when no split pays off.
 const MAX_LEAF: usize = 8;
 
@@ -323,8 +325,9 @@ fn build_binary(count: usize, triangle: impl Fn(usize) -> Tri) -> (Vec<Node>, Ve
             }
         }
         let parent_area = area(&lo, &hi);
-        // Traversal costs about as much as one triangle test.
-        let split_cost = 1.0 + best.0 / parent_area.max(f64::MIN_POSITIVE);
+        // Visiting a 4-wide node costs about two triangle tests: measured on the 1.1 M-triangle
+        // house, this gives 40 % fewer nodes than 1 and casts a few % faster.
+        let split_cost = TRAVERSAL_COST + best.0 / parent_area.max(f64::MIN_POSITIVE);
         let no_split = best.1 == usize::MAX;
         if ((no_split || split_cost >= n as f64) && n <= MAX_LEAF) || (no_split && chi == clo) {
             // No split pays off, or none separates anything (all centres coincide).

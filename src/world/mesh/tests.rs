@@ -300,3 +300,24 @@ fn hierarchy_answers_are_exactly_the_brute_force_loops() {
         assert!(hits > 800, "scene {s}: only {hits} rays hit: the test shoots past the scene");
     }
 }
+
+#[test]
+fn rays_of_infinities_nans_and_zeros_get_the_brute_force_answer() {
+    // Every box looks entered to such a ray: the traversal must still end, and agree.
+    let scene = random_soup(9, 500);
+    let (inf, nan) = (f64::INFINITY, f64::NAN);
+    let rays = [
+        ([0.0, 0.0, 0.0], [nan, 1.0, 0.0]),
+        ([0.0, 0.0, 0.0], [0.0, 0.0, 0.0]),
+        ([0.0, 0.0, 0.0], [inf, 1.0, 0.5]),
+        ([inf, 0.0, 0.0], [-1.0, 0.0, 0.0]),
+        ([nan, 0.0, 0.0], [0.0, 1.0, 0.0]),
+        ([0.0, -9.0, 0.0], [1e-300, 1.0, -1e-300]),
+    ];
+    for (o, d) in rays {
+        let fast = scene.intersect(o, d, 0.0, inf);
+        let slow = scene.intersect_brute_force(o, d, 0.0, inf);
+        assert_eq!(format!("{fast:?}"), format!("{slow:?}"), "{o:?} + t {d:?}");
+        assert_eq!(scene.hits_along(o, d, 0.0, inf).len(), all_hits_brute_force(&scene, o, d, 0.0, inf).len());
+    }
+}
