@@ -277,9 +277,11 @@ impl SlurmPlan {
             quote_path(&self.root)
         );
         let _ = writeln!(s, "pid=$!\nwait \"$pid\"\nrc=$?");
+        // When the signal reaches the run and the script together, bash may already have reaped
+        // the run, and a second wait then says -1 (bash 5.2): wait again only while it is there.
         let _ =
             writeln!(s, "# A trapped signal ends the first wait early; the second one returns the run's own status.");
-        let _ = writeln!(s, "if [ -n \"$stopped\" ]; then wait \"$pid\"; rc=$?; fi");
+        let _ = writeln!(s, "if [ -n \"$stopped\" ] && kill -0 \"$pid\" 2>/dev/null; then wait \"$pid\"; rc=$?; fi");
         let _ = writeln!(s, "if [ \"$rc\" -ne 0 ]; then");
         let _ = writeln!(
             s,
