@@ -290,7 +290,7 @@ fn hierarchy_answers_are_exactly_the_brute_force_loops() {
             let t_max = [f64::INFINITY, 8.0][r % 2];
             let fast = scene.intersect(o, d, 1e-9, t_max);
             let slow = scene.intersect_brute_force(o, d, 1e-9, t_max);
-            assert_eq!(fast, slow, "scene {s}, ray {r}: {o:?} + t {d:?}");
+            assert_eq!(fast, slow, "scene {s}, ray {r}: {}", ray_text(o, d));
             assert_eq!(scene.bvh.nearest(&bvh::Ray::new(o, d), 1e-9, t_max), slow, "baseline build");
             hits += fast.is_some() as usize;
             if r % 8 == 0 {
@@ -299,6 +299,16 @@ fn hierarchy_answers_are_exactly_the_brute_force_loops() {
         }
         assert!(hits > 800, "scene {s}: only {hits} rays hit: the test shoots past the scene");
     }
+}
+
+/// A ray as people write it, for assertion messages.
+fn ray_text(o: [f64; 3], d: [f64; 3]) -> String {
+    format!("({}, {}, {}) + t ({}, {}, {})", o[0], o[1], o[2], d[0], d[1], d[2])
+}
+
+/// A hit's fields as bits, so that two answers compare exactly, NaNs included.
+fn hit_bits(hit: Option<MeshHit>) -> Option<(u64, u32, [u64; 3])> {
+    hit.map(|h| (h.t.to_bits(), h.triangle, h.barycentrics.map(f64::to_bits)))
 }
 
 #[test]
@@ -317,7 +327,8 @@ fn rays_of_infinities_nans_and_zeros_get_the_brute_force_answer() {
     for (o, d) in rays {
         let fast = scene.intersect(o, d, 0.0, inf);
         let slow = scene.intersect_brute_force(o, d, 0.0, inf);
-        assert_eq!(format!("{fast:?}"), format!("{slow:?}"), "{o:?} + t {d:?}");
+        // Bits, not ==: a NaN in an answer must match a NaN.
+        assert_eq!(hit_bits(fast), hit_bits(slow), "{}", ray_text(o, d));
         assert_eq!(scene.hits_along(o, d, 0.0, inf).len(), all_hits_brute_force(&scene, o, d, 0.0, inf).len());
     }
 }
