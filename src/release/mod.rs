@@ -537,12 +537,28 @@ pub fn release(req: &ReleaseRequest) -> Result<String> {
     let card_text = card::write_card(&m, quality.as_ref());
     m.card = write_file(&tmp.join(CARD), card_text.as_bytes())?;
     let json = serde_json::to_string_pretty(&m)? + "\n";
-    write_file(&tmp.join(RELEASE_MANIFEST), json.as_bytes())?;
+    let release_record = write_file(&tmp.join(RELEASE_MANIFEST), json.as_bytes())?;
 
-    // SHA256SUMS last: it covers every other file, in `sha256sum -c` format.
+    // SHA256SUMS last: it covers every other file, in `sha256sum -c` format. The hashes are
+    // those taken while the files were written (a release can be terabytes: no second read);
+    // a file without one would be hashed here.
+    let mut known: BTreeMap<String, String> = BTreeMap::new();
+    for (name, d) in &m.datasets {
+        known.extend(d.parts.iter().map(|(part, r)| (format!("{name}/{part}"), r.sha256.clone())));
+        known.insert(d.manifest.file.clone(), d.manifest.sha256.clone());
+        if let Some(a) = &d.archive {
+            known.insert(a.file.clone(), a.sha256.clone());
+        }
+    }
+    for r in [&m.pipeline.file, &m.card, &release_record] {
+        known.insert(r.file.clone(), r.sha256.clone());
+    }
     let mut sums = String::new();
     for rel in files_under(&tmp)? {
-        let sha = dataset::io::sha256_file(&tmp.join(&rel))?;
+        let sha = match known.remove(&rel) {
+            Some(sha) => sha,
+            None => dataset::io::sha256_file(&tmp.join(&rel))?,
+        };
         sums.push_str(&format!("{sha}  {rel}\n"));
     }
     write_file(&tmp.join(CHECKSUMS), sums.as_bytes())?;
