@@ -9,7 +9,12 @@ pub struct Case {
 }
 
 pub fn load(name: &str) -> Case {
-    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/gsplat");
+    load_from("gsplat", name)
+}
+
+/// A case of another fixture directory under tests/fixtures (same format).
+pub fn load_from(fixtures: &str, name: &str) -> Case {
+    let dir = format!("{}/tests/fixtures/{fixtures}", env!("CARGO_MANIFEST_DIR"));
     let meta: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(format!("{dir}/{name}.json")).unwrap()).unwrap();
     let bytes = std::fs::read(format!("{dir}/{name}.bin")).unwrap();
