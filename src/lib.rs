@@ -10,6 +10,7 @@ pub mod geometry;
 pub mod inspect;
 pub mod metrics;
 pub mod pipeline;
+pub mod pretrain;
 pub mod progress;
 pub mod release;
 pub mod render;
