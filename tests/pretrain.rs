@@ -1,6 +1,8 @@
 //! Pre-training pieces: the differentiable SSIM against `metrics::ssim` and finite
 //! differences, the checkpointable AdamW against candle-nn's, checkpoints and the log.
 
+mod common;
+
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::Optimizer;
 use rand::{Rng, SeedableRng};
@@ -144,7 +146,7 @@ fn gradient_clipping_scales_to_the_norm() {
     assert!((m - want).abs() < 1e-6 * want, "first-moment norm {m} vs {want}");
 }
 
-fn train(opt: &mut AdamW, vars: &[(String, Var)], from: usize, to: usize) {
+fn optimise(opt: &mut AdamW, vars: &[(String, Var)], from: usize, to: usize) {
     for step in from..to {
         let g = toy_loss(vars, step).backward().unwrap();
         opt.step(&g, Some(2.0)).unwrap();
@@ -159,11 +161,11 @@ fn a_resumed_run_reaches_the_same_weights() {
     // Uninterrupted: 10 steps.
     let straight = named_vars(3);
     let mut opt = AdamW::new(straight.clone(), params.clone()).unwrap();
-    train(&mut opt, &straight, 0, 10);
+    optimise(&mut opt, &straight, 0, 10);
     // Interrupted after 4: checkpoint, a fresh process state, resume.
     let first = named_vars(3);
     let mut opt1 = AdamW::new(first.clone(), params.clone()).unwrap();
-    train(&mut opt1, &first, 0, 4);
+    optimise(&mut opt1, &first, 0, 4);
     let path = dir.path().join("checkpoint.safetensors");
     let info = CheckpointInfo { step: 4, seed: 9, wall_s: 1.5, settings: serde_json::json!({"lr": 0.03}) };
     checkpoint::save(&path, &opt1, &info, &config).unwrap();
@@ -172,7 +174,7 @@ fn a_resumed_run_reaches_the_same_weights() {
     let got = checkpoint::load(&path, &mut opt2, &config).unwrap();
     assert_eq!(got, info);
     assert_eq!(opt2.step_t, 4);
-    train(&mut opt2, &resumed, 4, 10);
+    optimise(&mut opt2, &resumed, 4, 10);
     assert_eq!(values(&resumed), values(&straight));
     // No temporary left beside it.
     let names: Vec<String> =
@@ -231,4 +233,133 @@ fn the_step_log_round_trips() {
     let path = dir.path().join("train_log.parquet");
     write_steps(&path, &rows).unwrap();
     assert_eq!(read_steps(&path).unwrap(), rows);
+}
+
+// ---------------------------------------------------------------------------------------
+// The training loop, with a stand-in network (per-primitive linear heads) so it is tested
+// apart from the U-Net.
+
+use unitedvln::pretrain::data;
+use unitedvln::pretrain::train::{batch_views, train, GaussianRegressor, RunFiles, TrainSettings};
+use unitedvln::render::splat::SplatSettings;
+
+struct LinearHeads {
+    w: Var,
+    b: Var,
+}
+
+impl LinearHeads {
+    fn new(seed: u64) -> Self {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let w: Vec<f32> = (0..6 * 8).map(|_| rng.random_range(-0.05f32..0.05)).collect();
+        // Bias: identity rotation, 2 cm scales, opacity sigmoid(1).
+        let b = vec![1.0f32, 0.0, 0.0, 0.0, 0.02f32.ln(), 0.02f32.ln(), 0.02f32.ln(), 1.0];
+        LinearHeads {
+            w: Var::from_tensor(&Tensor::from_vec(w, (6, 8), &Device::Cpu).unwrap()).unwrap(),
+            b: Var::from_tensor(&Tensor::from_vec(b, 8, &Device::Cpu).unwrap()).unwrap(),
+        }
+    }
+}
+
+impl GaussianRegressor for LinearHeads {
+    fn named_vars(&self) -> Vec<(String, Var)> {
+        vec![("heads.weight".to_string(), self.w.clone()), ("heads.bias".to_string(), self.b.clone())]
+    }
+    fn config_json(&self) -> serde_json::Value {
+        serde_json::json!({"model": "linear heads"})
+    }
+    fn image_gaussians(&self, xyz: &Tensor, rgb: &Tensor) -> candle_core::Result<Tensor> {
+        let x = Tensor::cat(&[xyz, rgb], 1)?;
+        let h = x.matmul(self.w.as_tensor())?.broadcast_add(self.b.as_tensor())?;
+        let q = h.narrow(1, 0, 4)?;
+        let q = q.broadcast_div(&q.sqr()?.sum_keepdim(1)?.sqrt()?)?;
+        let s = h.narrow(1, 4, 3)?.exp()?.clamp(0.001f32, 0.3f32)?;
+        let o = candle_nn::ops::sigmoid(&h.narrow(1, 7, 1)?)?;
+        Tensor::cat(&[xyz, &q, &s, &o, rgb], 1)
+    }
+}
+
+fn tiny_training_root(dir: &std::path::Path) -> std::path::PathBuf {
+    let toml = common::TINY.replace(
+        r#"stages = ["episodes", "simulate", "project", "encode", "stq", "gaussians", "render", "quality", "targets"]"#,
+        r#"stages = ["episodes", "simulate", "project", "stq", "gaussians", "render"]"#,
+    ) + "\n[render]\nrandom_targets = 2\n";
+    let p = common::write_pipeline(dir, "train.toml", &toml);
+    let out = dir.join("root");
+    common::ok(&common::unitedvln(&["run", p.to_str().unwrap(), "--out", out.to_str().unwrap()]));
+    out
+}
+
+#[test]
+fn batches_depend_on_seed_and_step_only() {
+    assert_eq!(batch_views(3, 7, 50, 4), batch_views(3, 7, 50, 4));
+    assert_ne!(batch_views(3, 7, 50, 4), batch_views(3, 8, 50, 4));
+    let b = batch_views(1, 1, 50, 4);
+    assert_eq!(b.len(), 4);
+    assert!(b.windows(2).all(|w| w[0] < w[1]), "distinct views");
+    assert_eq!(batch_views(1, 1, 3, 4).len(), 3);
+}
+
+#[test]
+fn training_resumes_after_a_stop_to_the_same_weights_and_log() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = tiny_training_root(dir.path());
+    let set = data::load(&root, &["random".to_string()]).unwrap();
+    assert!(set.views.len() >= 4, "{} random views", set.views.len());
+    let held = data::load(&root, &["candidate".to_string()]).unwrap();
+    let settings = TrainSettings {
+        steps: 6,
+        batch: 2,
+        lr: 5e-3,
+        checkpoint_every: 2,
+        validate_every: 3,
+        ..TrainSettings::default()
+    };
+    let json = serde_json::to_value(&settings).unwrap();
+    let splat = SplatSettings::default();
+
+    let straight = RunFiles { dir: dir.path().join("straight") };
+    let out = train(&LinearHeads::new(1), &set, Some(&held), &settings, &splat, &straight, &json, None).unwrap();
+    assert_eq!(out.steps_done, 6);
+    assert!(out.resumed_from.is_none());
+
+    let stopped = RunFiles { dir: dir.path().join("stopped") };
+    let first = train(&LinearHeads::new(1), &set, Some(&held), &settings, &splat, &stopped, &json, Some(3)).unwrap();
+    assert_eq!(first.steps_done, 3);
+    assert!(!stopped.weights().exists(), "no final weights before the last step");
+    // A fresh model with other initial weights: the checkpoint replaces them.
+    let second = train(&LinearHeads::new(99), &set, Some(&held), &settings, &splat, &stopped, &json, None).unwrap();
+    assert_eq!(second.resumed_from, Some(3));
+    assert_eq!(std::fs::read(straight.weights()).unwrap(), std::fs::read(stopped.weights()).unwrap());
+    let (a, b) = (read_steps(&straight.steps_log()).unwrap(), read_steps(&stopped.steps_log()).unwrap());
+    assert_eq!(a.len(), 6);
+    let strip = |rows: Vec<StepRow>| rows.into_iter().map(|r| StepRow { wall_s: 0.0, ..r }).collect::<Vec<_>>();
+    assert_eq!(strip(a), strip(b), "same losses, norms and PSNRs step by step");
+    let v = unitedvln::pretrain::log::read_validations(&stopped.validation_log()).unwrap();
+    assert_eq!(v.iter().map(|r| r.step).collect::<Vec<_>>(), vec![3, 6]);
+    assert!(v.iter().all(|r| r.views == held.views.len() as u64 && r.psnr.is_finite() && r.analytic_psnr.is_finite()));
+
+    // Other settings with the same checkpoint are refused.
+    let other = TrainSettings { lr: 1e-3, ..settings.clone() };
+    let err =
+        train(&LinearHeads::new(1), &set, None, &other, &splat, &stopped, &serde_json::to_value(&other).unwrap(), None)
+            .err()
+            .unwrap();
+    assert!(format!("{err:#}").contains("other [pretrain] settings"), "{err:#}");
+}
+
+#[test]
+fn training_lowers_the_loss() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = tiny_training_root(dir.path());
+    let set = data::load(&root, &["random".to_string()]).unwrap();
+    let settings = TrainSettings { steps: 30, batch: 2, lr: 2e-2, checkpoint_every: 100, ..TrainSettings::default() };
+    let files = RunFiles { dir: dir.path().join("run") };
+    train(&LinearHeads::new(2), &set, None, &settings, &SplatSettings::default(), &files, &serde_json::json!({}), None)
+        .unwrap();
+    let rows = read_steps(&files.steps_log()).unwrap();
+    let mean = |r: &[StepRow]| r.iter().map(|x| x.loss).sum::<f64>() / r.len() as f64;
+    let (first, last) = (mean(&rows[..5]), mean(&rows[25..]));
+    eprintln!("loss: first five steps {first:.4}, last five {last:.4}");
+    assert!(last < 0.9 * first, "the loss went from {first} to {last}");
 }

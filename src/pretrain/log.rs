@@ -97,48 +97,69 @@ pub fn write_validations(path: &Path, rows: &[ValidationRow]) -> Result<()> {
     )
 }
 
-/// Reads a step log back (a resumed run continues it).
-pub fn read_steps(path: &Path) -> Result<Vec<StepRow>> {
+/// The columns of a log file: the u64 ones and the f64 ones, by name.
+type Columns = (std::collections::BTreeMap<String, Vec<u64>>, std::collections::BTreeMap<String, Vec<f64>>);
+
+fn read_columns(path: &Path) -> Result<Columns> {
     use anyhow::Context;
-    use arrow::array::Array;
     let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
     let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
         .with_context(|| format!("{}: not a Parquet file", path.display()))?
         .build()?;
-    let mut out = Vec::new();
+    let (mut ints, mut floats) = Columns::default();
     for batch in reader {
         let batch = batch?;
-        let col = |name: &str| -> Result<ArrayRef> {
-            batch.column_by_name(name).cloned().ok_or_else(|| anyhow::anyhow!("{}: no column {name}", path.display()))
-        };
-        let f = |name: &str| -> Result<Vec<f64>> {
-            let c = col(name)?;
-            let a = c
-                .as_any()
-                .downcast_ref::<Float64Array>()
-                .ok_or_else(|| anyhow::anyhow!("{}: column {name} is not float64", path.display()))?;
-            Ok(a.values().to_vec())
-        };
-        let steps = col("step")?;
-        let steps = steps
-            .as_any()
-            .downcast_ref::<UInt64Array>()
-            .ok_or_else(|| anyhow::anyhow!("{}: column step is not uint64", path.display()))?;
-        let (loss, l1, l2, ssim, psnr, lr, gn, wall) =
-            (f("loss")?, f("l1")?, f("l2")?, f("ssim")?, f("psnr")?, f("lr")?, f("grad_norm")?, f("wall_s")?);
-        for i in 0..steps.len() {
-            out.push(StepRow {
-                step: steps.value(i),
-                loss: loss[i],
-                l1: l1[i],
-                l2: l2[i],
-                ssim: ssim[i],
-                psnr: psnr[i],
-                lr: lr[i],
-                grad_norm: gn[i],
-                wall_s: wall[i],
-            });
+        for (field, col) in batch.schema().fields().iter().zip(batch.columns()) {
+            if let Some(a) = col.as_any().downcast_ref::<UInt64Array>() {
+                ints.entry(field.name().clone()).or_default().extend(a.values().iter());
+            } else if let Some(a) = col.as_any().downcast_ref::<Float64Array>() {
+                floats.entry(field.name().clone()).or_default().extend(a.values().iter());
+            }
         }
     }
-    Ok(out)
+    Ok((ints, floats))
+}
+
+fn take<T: Clone>(path: &Path, m: &std::collections::BTreeMap<String, Vec<T>>, name: &str) -> Result<Vec<T>> {
+    m.get(name).cloned().ok_or_else(|| anyhow::anyhow!("{}: no column {name} of the expected type", path.display()))
+}
+
+/// Reads a step log back (a resumed run continues it).
+pub fn read_steps(path: &Path) -> Result<Vec<StepRow>> {
+    let (ints, floats) = read_columns(path)?;
+    let step = take(path, &ints, "step")?;
+    let f = |n: &str| take(path, &floats, n);
+    let (loss, l1, l2, ssim, psnr, lr, gn, wall) =
+        (f("loss")?, f("l1")?, f("l2")?, f("ssim")?, f("psnr")?, f("lr")?, f("grad_norm")?, f("wall_s")?);
+    Ok((0..step.len())
+        .map(|i| StepRow {
+            step: step[i],
+            loss: loss[i],
+            l1: l1[i],
+            l2: l2[i],
+            ssim: ssim[i],
+            psnr: psnr[i],
+            lr: lr[i],
+            grad_norm: gn[i],
+            wall_s: wall[i],
+        })
+        .collect())
+}
+
+/// Reads a validation log back.
+pub fn read_validations(path: &Path) -> Result<Vec<ValidationRow>> {
+    let (ints, floats) = read_columns(path)?;
+    let (step, views) = (take(path, &ints, "step")?, take(path, &ints, "views")?);
+    let f = |n: &str| take(path, &floats, n);
+    let (psnr, ssim, ap, as_) = (f("psnr")?, f("ssim")?, f("analytic_psnr")?, f("analytic_ssim")?);
+    Ok((0..step.len())
+        .map(|i| ValidationRow {
+            step: step[i],
+            views: views[i],
+            psnr: psnr[i],
+            ssim: ssim[i],
+            analytic_psnr: ap[i],
+            analytic_ssim: as_[i],
+        })
+        .collect())
 }

@@ -2,6 +2,8 @@
 //! whose state checkpoints hold, checkpoints and the training log.
 
 pub mod checkpoint;
+pub mod data;
 pub mod log;
 pub mod loss;
 pub mod optim;
+pub mod train;

@@ -68,7 +68,7 @@ pub fn median_valid_depth(depth: &[f32]) -> Option<f64> {
 }
 
 /// Row `r` of a list column of primitive `T`, checked against its expected length.
-fn list_row<T: ArrowPrimitiveType>(
+pub(crate) fn list_row<T: ArrowPrimitiveType>(
     l: &ListArray,
     r: usize,
     name: &str,
