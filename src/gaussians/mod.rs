@@ -4,6 +4,8 @@
 //! without trained weights; the learned Pcd U-Net with its rotation / scale / opacity heads
 //! (normalise, exp, sigmoid) implements the same trait.
 
+pub mod learned;
+
 use std::num::NonZeroUsize;
 
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
