@@ -122,7 +122,24 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
-    /// Tables of render quality over ROOT/quality (polars), and an optional gallery.
+    /// Train the Gaussian branch (Pcd U-Net and heads) on the pipeline's own renders'
+    /// ground truth, validated on held-out houses; writes ROOT/pretrain/ (checkpoint, logs,
+    /// model.safetensors). Run again to resume from its checkpoint.
+    Pretrain {
+        /// Pipeline TOML with a [pretrain] section (e.g. pipelines/pretrain.toml).
+        pipeline: PathBuf,
+        /// Output root (overrides pipeline.out); the held-out houses go to ROOT-held-out.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// End this invocation after this many steps, with a checkpoint (a later run resumes).
+        #[arg(long)]
+        stop_after: Option<u64>,
+        /// Worker threads (overrides pipeline.threads; 0 = all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+    },
+    /// Tables of render quality over ROOT/quality (polars), and an optional gallery; with a
+    /// training run in ROOT/pretrain, its training curve too.
     Report {
         root: PathBuf,
         /// How many of the worst views to list.
@@ -137,6 +154,9 @@ enum Command {
         /// Report over the parts there are even when the quality dataset is incomplete.
         #[arg(long)]
         allow_incomplete: bool,
+        /// Write the training curve of ROOT/pretrain (loss; train and held-out PSNR against the analytic Gaussians) as this PNG.
+        #[arg(long)]
+        training_plot: Option<PathBuf>,
     },
     /// Check every part of an output root (or of the named datasets) against its manifest:
     /// all parts present, sizes and sha256 match. On a release directory: every checksum,
@@ -345,6 +365,70 @@ fn run(args: &RunArgs, only: Option<StageName>) -> Result<()> {
         None => {
             pipeline::run_pipeline(&cfg, &root, &opts)?;
         }
+    }
+    Ok(())
+}
+
+fn report(
+    root: &Path,
+    worst: usize,
+    gallery: Option<&Path>,
+    gallery_views: usize,
+    allow_incomplete: bool,
+    training_plot: Option<&Path>,
+) -> Result<()> {
+    let training = root.join("pretrain");
+    let has_training = training.join("train_log.parquet").exists();
+    if root.join("quality").exists() || !has_training {
+        print!("{}", unitedvln::report::report(root, worst, allow_incomplete)?);
+        if let Some(dir) = gallery {
+            let files = unitedvln::report::gallery(root, dir, gallery_views, allow_incomplete)?;
+            println!("gallery: {} files in {} (open index.html)", files.len(), dir.display());
+        }
+    }
+    if has_training {
+        print!("{}", unitedvln::report::training::training_table(&training)?);
+    }
+    if let Some(png) = training_plot {
+        unitedvln::report::training::training_plot(&training, png)?;
+        println!("training curve: {}", png.display());
+    }
+    Ok(())
+}
+
+fn pretrain(pipeline: &Path, out: Option<&Path>, stop_after: Option<u64>, threads: Option<usize>) -> Result<()> {
+    let mut cfg = PipelineConfig::load(pipeline)?;
+    if let Some(t) = threads {
+        cfg.pipeline.threads = t as i64;
+    }
+    if cfg.pipeline.threads > 0 {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(cfg.pipeline.threads as usize)
+            .build_global()
+            .context("starting the thread pool")?;
+    }
+    let root = out.map(Path::to_path_buf).unwrap_or_else(|| cfg.pipeline.out.clone());
+    let outcome = unitedvln::pretrain::run(&cfg, &root, stop_after)?;
+    let dir = root.join("pretrain");
+    match &outcome.resumed_from {
+        Some(s) => println!("pretrain: resumed at step {s}, now at step {}", outcome.steps_done),
+        None => println!("pretrain: {} steps", outcome.steps_done),
+    }
+    if let Some(v) = &outcome.last_validation {
+        println!(
+            "held-out views ({}): PSNR {:.2} dB learned vs {:.2} dB analytic ({:+.2}), SSIM {:.3} vs {:.3}",
+            v.views,
+            v.psnr,
+            v.analytic_psnr,
+            v.psnr - v.analytic_psnr,
+            v.ssim,
+            v.analytic_ssim
+        );
+    }
+    if outcome.steps_done == cfg.pretrain.train.steps {
+        println!("weights: {}", dir.join("model.safetensors").display());
+    } else {
+        println!("checkpoint: {} (run the same command again to go on)", dir.join("checkpoint.safetensors").display());
     }
     Ok(())
 }
@@ -648,15 +732,11 @@ fn main() -> ExitCode {
         Command::Embed { weights, config, images, raw_npy, patch_grid, forward, out } => {
             embed(weights, config.as_deref(), images, raw_npy.as_deref(), patch_grid.as_deref(), *forward, out)
         }
-        Command::Report { root, worst, gallery, gallery_views, allow_incomplete } => {
-            unitedvln::report::report(root, *worst, *allow_incomplete).and_then(|text| {
-                print!("{text}");
-                if let Some(dir) = gallery {
-                    let files = unitedvln::report::gallery(root, dir, *gallery_views, *allow_incomplete)?;
-                    println!("gallery: {} files in {} (open index.html)", files.len(), dir.display());
-                }
-                Ok(())
-            })
+        Command::Report { root, worst, gallery, gallery_views, allow_incomplete, training_plot } => {
+            report(root, *worst, gallery.as_deref(), *gallery_views, *allow_incomplete, training_plot.as_deref())
+        }
+        Command::Pretrain { pipeline, out, stop_after, threads } => {
+            pretrain(pipeline, out.as_deref(), *stop_after, *threads)
         }
         Command::ExportScene { pipeline, scene, out } => export_scene(pipeline, scene, out),
         Command::Inspect { path } => unitedvln::inspect::inspect(path).map(|r| print!("{r}")),

@@ -363,3 +363,106 @@ fn training_lowers_the_loss() {
     eprintln!("loss: first five steps {first:.4}, last five {last:.4}");
     assert!(last < 0.9 * first, "the loss went from {first} to {last}");
 }
+
+// ---------------------------------------------------------------------------------------
+// `unitedvln pretrain` and `report --training-plot`, with a tiny U-Net.
+
+const TINY_PRETRAIN: &str = r#"
+[pretrain]
+held_out_seed = 2
+held_out_scenes = 1
+init = "random:3"
+
+[pretrain.train]
+steps = 4
+batch = 2
+lr = 1e-3
+checkpoint_every = 2
+validate_every = 2
+
+[pretrain.model.unet]
+sa = [{ npoint_ratio = 0.25, radius = 0.4, neighbours = 8, mlp = [8] }]
+fp = [[8]]
+groups = 4
+descriptor = 8
+
+[pretrain.model.heads]
+hidden = 8
+"#;
+
+fn tiny_pretrain_pipeline(dir: &std::path::Path, extra: &str) -> std::path::PathBuf {
+    let toml = common::TINY.replace(
+        r#"stages = ["episodes", "simulate", "project", "encode", "stq", "gaussians", "render", "quality", "targets"]"#,
+        r#"stages = ["episodes", "simulate", "project", "stq", "gaussians", "render"]"#,
+    ) + "\n[render]\nviews = \"random_heading\"\nrandom_targets = 2\n"
+        + extra;
+    common::write_pipeline(dir, "pretrain.toml", &toml)
+}
+
+#[test]
+fn pretrain_command_trains_resumes_and_reports() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = tiny_pretrain_pipeline(dir.path(), TINY_PRETRAIN);
+    let root = dir.path().join("root");
+    let (ps, rs) = (p.to_str().unwrap(), root.to_str().unwrap());
+    let first = common::unitedvln(&["pretrain", ps, "--out", rs, "--stop-after", "2"]);
+    common::ok(&first);
+    let said = String::from_utf8_lossy(&first.stdout).to_string();
+    assert!(said.contains("pretrain: 2 steps") && said.contains("checkpoint:"), "{said}");
+    assert!(root.join("pretrain/checkpoint.safetensors").exists());
+    assert!(!root.join("pretrain/model.safetensors").exists());
+    assert!(dir.path().join("root-held-out/renders").is_dir(), "the held-out houses are rendered beside the root");
+
+    let second = common::unitedvln(&["pretrain", ps, "--out", rs]);
+    common::ok(&second);
+    let said = String::from_utf8_lossy(&second.stdout).to_string();
+    assert!(said.contains("resumed at step 2, now at step 4"), "{said}");
+    assert!(said.contains("held-out views") && said.contains("dB analytic"), "{said}");
+
+    // The weights load as the gaussians stage would load them, and regress valid Gaussians.
+    use unitedvln::gaussians::learned::{checkpoint_config, LearnedInitialiser, ModelWeights};
+    let weights = root.join("pretrain/model.safetensors");
+    let config = checkpoint_config(&weights).unwrap();
+    assert_eq!(config.unet.descriptor, 8);
+    let init = LearnedInitialiser::load(&ModelWeights::File(weights), None).unwrap();
+    let pts: Vec<[f32; 3]> = (0..40).map(|i| [0.05 * i as f32, 1.0, 0.02 * (i % 7) as f32]).collect();
+    let cols: Vec<[u8; 3]> = (0..40).map(|i| [i as u8 * 5, 100, 200]).collect();
+    let g = init.try_initialise(&pts, &cols).unwrap();
+    assert_eq!(g.quats.len(), 40);
+    assert!(g.quats.iter().all(|q| (q.iter().map(|v| v * v).sum::<f32>() - 1.0).abs() < 1e-4));
+    assert!(g.scales.iter().flatten().all(|&s| (0.005..=0.2).contains(&s)));
+
+    let png = dir.path().join("curve.png");
+    let report = common::unitedvln(&["report", rs, "--training-plot", png.to_str().unwrap()]);
+    common::ok(&report);
+    let text = String::from_utf8_lossy(&report.stdout).to_string();
+    assert!(text.contains("## Training (4 steps") && text.contains("PSNR analytic"), "{text}");
+    let bytes = std::fs::read(&png).unwrap();
+    assert_eq!(&bytes[1..4], b"PNG");
+
+    // A finished run is left alone: running again does nothing and says where the weights are.
+    let before = std::fs::read(root.join("pretrain/model.safetensors")).unwrap();
+    let again = common::unitedvln(&["pretrain", ps, "--out", rs]);
+    common::ok(&again);
+    assert_eq!(std::fs::read(root.join("pretrain/model.safetensors")).unwrap(), before);
+}
+
+#[test]
+fn pretrain_refuses_held_out_houses_from_the_training_seed() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = tiny_pretrain_pipeline(dir.path(), &TINY_PRETRAIN.replace("held_out_seed = 2", "held_out_seed = 1"));
+    let out = common::unitedvln(&["pretrain", p.to_str().unwrap(), "--out", dir.path().join("r").to_str().unwrap()]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("pretrain.held_out_seed is simulator.seed (1)"), "{err}");
+    assert!(!dir.path().join("r").exists(), "nothing is written");
+}
+
+#[test]
+fn the_pretrain_pipeline_parses() {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/pipelines/pretrain.toml");
+    let cfg = unitedvln::pipeline::PipelineConfig::load(std::path::Path::new(path)).unwrap();
+    cfg.pretrain.model.validate().unwrap();
+    assert_ne!(cfg.pretrain.held_out_seed, cfg.simulator.seed);
+    assert!(cfg.render.random_targets > 0);
+}

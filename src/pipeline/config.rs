@@ -63,6 +63,9 @@ pub struct PipelineConfig {
     pub render: crate::stages::render::RenderConfig,
     #[serde(default)]
     pub encoder: crate::stages::encode::EncoderSettings,
+    /// `unitedvln pretrain` (not a stage: no dataset depends on it).
+    #[serde(default)]
+    pub pretrain: crate::pretrain::PretrainConfig,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -196,6 +196,10 @@ pub fn train(
         resumed_from = Some(info.step);
     }
     let start = opt.step_t as u64;
+    if start >= settings.steps && files.weights().exists() {
+        // Finished: nothing to redo, nothing rewritten.
+        return Ok(TrainOutcome { steps_done: start, resumed_from, last_validation: validations.last().cloned() });
+    }
     let end = match stop_after {
         Some(n) => (start + n).min(settings.steps),
         None => settings.steps,

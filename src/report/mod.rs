@@ -1,6 +1,8 @@
 //! `unitedvln report`: polars queries over the `quality` dataset, and a gallery of the best
 //! and worst views (ground truth beside render) as PNGs with an index.html.
 
+pub mod training;
+
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
