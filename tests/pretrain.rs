@@ -466,3 +466,88 @@ fn the_pretrain_pipeline_parses() {
     assert_ne!(cfg.pretrain.held_out_seed, cfg.simulator.seed);
     assert!(cfg.render.random_targets > 0);
 }
+
+#[test]
+fn a_tiny_model_overfits_one_view() {
+    // A textured wall of 400 primitives in front of a 32×32 camera. The target is rendered
+    // from the Gaussians a "teacher" (the same network, other weights, its scale and opacity
+    // heads shifted) regresses; the student starts from its own random weights and must fit
+    // the view through the network, the splatter's backward and AdamW. Means and colours are
+    // the primitives' in both, so the target is reachable; a wrong gradient stalls it.
+    use unitedvln::gaussians::learned::ModelConfig;
+    use unitedvln::pretrain::TrainableModel;
+    use unitedvln::render::splat::op::splat_render;
+    use unitedvln::render::splat::SplatCamera;
+    let config: ModelConfig = toml::from_str(
+        r#"
+[unet]
+sa = [{ npoint_ratio = 0.25, radius = 0.3, neighbours = 8, mlp = [8] }]
+fp = [[8]]
+groups = 4
+descriptor = 8
+[heads]
+hidden = 8
+scale_min = 0.01
+scale_max = 0.3
+"#,
+    )
+    .unwrap();
+    config.validate().unwrap();
+    let mut pts = Vec::new();
+    let mut cols = Vec::new();
+    for i in 0..20 {
+        for j in 0..20 {
+            let (x, y) = (-0.8 + 0.08 * i as f32, -0.8 + 0.08 * j as f32);
+            pts.extend_from_slice(&[x, y, 2.0 + 0.1 * (3.0 * x).sin()]);
+            let checker = ((i / 4 + j / 4) % 2) as f32;
+            cols.extend_from_slice(&[0.2 + 0.6 * checker, 0.3 + 0.02 * i as f32, 0.8 - 0.5 * checker]);
+        }
+    }
+    let dev = Device::Cpu;
+    let xyz = Tensor::from_vec(pts, (400, 3), &dev).unwrap();
+    let rgb = Tensor::from_vec(cols, (400, 3), &dev).unwrap();
+    let cam = SplatCamera {
+        rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+        translation: [0.0, 0.0, 0.0],
+        fx: 24.0,
+        fy: 24.0,
+        cx: 16.0,
+        cy: 16.0,
+        width: 32,
+        height: 32,
+    };
+    let splat = SplatSettings::default();
+    let teacher = TrainableModel::new(&config, "random:7").unwrap();
+    for (name, var) in &teacher.vars {
+        if name == "heads.scale.fc2.bias" || name == "heads.opacity.fc2.bias" {
+            let shifted = (var.as_tensor() + 1.0).unwrap();
+            var.set(&shifted).unwrap();
+        }
+    }
+    let target = splat_render(&teacher.image_gaussians(&xyz, &rgb).unwrap(), &cam, &splat)
+        .unwrap()
+        .narrow(2, 0, 3)
+        .unwrap()
+        .detach();
+    let student = TrainableModel::new(&config, "random:3").unwrap();
+    let mut opt =
+        AdamW::new(student.named_vars(), ParamsAdamW { lr: 2e-2, weight_decay: 0.0, ..Default::default() }).unwrap();
+    let psnr_of = |m: &TrainableModel| -> f64 {
+        let out = splat_render(&m.image_gaussians(&xyz, &rgb).unwrap(), &cam, &splat).unwrap().narrow(2, 0, 3).unwrap();
+        let mse = (out - &target).unwrap().sqr().unwrap().mean_all().unwrap().to_scalar::<f32>().unwrap() as f64;
+        10.0 * (1.0 / mse).log10()
+    };
+    let first = psnr_of(&student);
+    let mut reached = first;
+    let mut steps = 0;
+    while reached <= 30.0 && steps < 300 {
+        let out = splat_render(&student.image_gaussians(&xyz, &rgb).unwrap(), &cam, &splat).unwrap();
+        let loss = (out.narrow(2, 0, 3).unwrap() - &target).unwrap().sqr().unwrap().mean_all().unwrap();
+        opt.step(&loss.backward().unwrap(), None).unwrap();
+        steps += 1;
+        reached = psnr_of(&student);
+    }
+    eprintln!("overfit: {first:.1} dB at the start, {reached:.1} dB after {steps} steps");
+    assert!(first < 25.0, "the start should be far from the target ({first:.1} dB)");
+    assert!(reached > 30.0, "reached only {reached:.1} dB in {steps} steps");
+}
