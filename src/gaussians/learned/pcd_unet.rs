@@ -28,12 +28,14 @@
 //!
 //! **No point-voxel branch.** PVCNN's PVConv adds a voxel branch (voxelise at 32³/16³/8³, two
 //! 3-D convolutions, squeeze-excitation, trilinear devoxelisation) beside each point MLP. We leave
-//! it out: a 32³ Conv3d with 32 channels is ~25 GFLOP per forward in candle's CPU im2col, tens of
-//! seconds on this project's 2-core machines, while the set abstraction gives the same multi-scale
-//! context at a fraction of the cost; and the STQ primitives P′ are already a density-subsampled
-//! set (paper Eq. 4–5), so the voxel branch's job of summarising dense neighbourhoods cheaply is
-//! mostly done before the network sees the points. PFGS's global LinearAttention after SA4 is
-//! left out for the same reason of cost.
+//! it out. Cost: PFGS's PVConv blocks are about 10 GFLOP per forward (a single 3×3×3 Conv3d at
+//! 32³ and 32 channels is 1.8 GFLOP) and twice that backward, and candle has no 3-D convolution
+//! (it would be a hand-written im2col over 32³ grids), so several seconds per forward and more
+//! per backward on this project's 2-core machines, for context the set abstraction levels
+//! already gather at every scale. Input: the STQ primitives P′ are already a density-subsampled
+//! set (paper Eq. 4–5), so the voxel branch's job of summarising dense neighbourhoods cheaply
+//! is mostly done before the network sees the points. PFGS's global LinearAttention after its
+//! fourth level is left out with its fourth level.
 //!
 //! PFGS's widths, for reference: SA (centres, radius, K, MLP) = (1024, 0.1, 32, [32, 64]),
 //! (256, 0.2, 32, [64, 128]), (64, 0.4, 32, [128, 256]), (16, 0.8, 32, [128, 128, 128]); FP MLPs
@@ -84,7 +86,7 @@ pub struct PcdUnetConfig {
 }
 
 impl Default for PcdUnetConfig {
-    /// About 1.5 s per forward on 100k points on 2 cores (README).
+    /// About 1.3 s per forward on 100k points on 2 cores (plan 0.3 s, network 1.0 s; README).
     fn default() -> Self {
         PcdUnetConfig {
             sa: vec![
