@@ -624,10 +624,21 @@ impl PcdUnet {
             let fine = levels - i - 1;
             let ip = &plan.levels[fine].interpolation;
             let nf = coords[fine].dim(0)?;
-            let c = up.dim(1)?;
-            let idx = Tensor::from_slice(&ip.index, nf * ip.k, &dev)?;
-            let w = Tensor::from_slice(&ip.weight, (nf, ip.k, 1), &dev)?.to_dtype(dtype)?;
-            let interpolated = up.index_select(&idx, 0)?.reshape((nf, ip.k, c))?.broadcast_mul(&w)?.sum(1)?;
+            // One gather and weighting per neighbour slot: contiguous (nf, C) rows throughout,
+            // faster in candle than a gather to (nf, k, C) and a sum over the middle axis.
+            let mut interpolated: Option<Tensor> = None;
+            for slot in 0..ip.k {
+                let idx: Vec<u32> = ip.index.iter().skip(slot).step_by(ip.k).copied().collect();
+                let w: Vec<f64> = ip.weight.iter().skip(slot).step_by(ip.k).copied().collect();
+                let idx = Tensor::from_vec(idx, nf, &dev)?;
+                let w = Tensor::from_vec(w, (nf, 1), &dev)?.to_dtype(dtype)?;
+                let term = up.index_select(&idx, 0)?.broadcast_mul(&w)?;
+                interpolated = Some(match interpolated {
+                    None => term,
+                    Some(acc) => (acc + term)?,
+                });
+            }
+            let interpolated = interpolated.expect("k ≥ 1");
             up = mlp.forward(&Tensor::cat(&[&interpolated, &feats[fine]], 1)?)?;
         }
         Ok(self.out.forward(&up)?)
