@@ -254,6 +254,10 @@ fn outputs_have_the_documented_shapes_and_pack_for_the_splatter() {
     let bad = Tensor::zeros((137, 4), DType::F32, &dev).unwrap();
     let e = model.forward(&x, &bad).unwrap_err().to_string();
     assert!(e.contains("N × 3") && e.contains("(137, 4)"), "{e}");
+    let mut nan = xyz.clone();
+    nan[40][1] = f32::NAN;
+    let e = model.forward(&tensor(&nan, DType::F32), &c).unwrap_err().to_string();
+    assert!(e.contains("input point 40 is not finite"), "{e}");
 }
 
 #[test]

@@ -650,6 +650,10 @@ pub fn plan(config: &PcdUnetConfig, points: &[[f32; 3]]) -> Result<Plan> {
     if points.is_empty() {
         bail!("the Pcd U-Net needs at least one point");
     }
+    if let Some(i) = points.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
+        let p = points[i];
+        bail!("the Pcd U-Net's input point {i} is not finite ({}, {}, {})", p[0], p[1], p[2]);
+    }
     let mut levels = Vec::new();
     let mut prev: Vec<[f32; 3]> = points.to_vec();
     for s in &config.sa {
