@@ -254,6 +254,10 @@ fn outputs_have_the_documented_shapes_and_pack_for_the_splatter() {
     let bad = Tensor::zeros((137, 4), DType::F32, &dev).unwrap();
     let e = model.forward(&x, &bad).unwrap_err().to_string();
     assert!(e.contains("N × 3") && e.contains("(137, 4)"), "{e}");
+    let mut nan = xyz.clone();
+    nan[40][1] = f32::NAN;
+    let e = model.forward(&tensor(&nan, DType::F32), &c).unwrap_err().to_string();
+    assert!(e.contains("input point 40 is not finite"), "{e}");
 }
 
 #[test]
@@ -541,41 +545,4 @@ fn forward_timing_100k() {
         (t3 - t2).as_secs_f64(),
         plan.levels.iter().map(|l| l.centres.len()).collect::<Vec<_>>()
     );
-}
-
-#[test]
-#[ignore]
-fn zz_profile_parts() {
-    let mut rng = ChaCha8Rng::seed_from_u64(12);
-    let pts: Vec<[f32; 3]> =
-        (0..100_000).map(|_| [rng.random::<f32>() * 6.0, rng.random::<f32>() * 3.0, 0.0]).collect();
-    let t = std::time::Instant::now();
-    let c = farthest_point_sample(&pts, 3125);
-    println!("fps {:.3}", t.elapsed().as_secs_f64());
-    let cx: Vec<[f32; 3]> = c.iter().map(|&i| pts[i as usize]).collect();
-    let t = std::time::Instant::now();
-    let _g = ball_query(&pts, &cx, 0.2, 16).unwrap();
-    println!("ball {:.3}", t.elapsed().as_secs_f64());
-    let t = std::time::Instant::now();
-    let _i = three_nn_interpolation(&cx, &pts, 3).unwrap();
-    println!("3nn {:.3}", t.elapsed().as_secs_f64());
-    let dev = Device::Cpu;
-    let x = Tensor::randn(0f32, 1.0, (100_000, 32), &dev).unwrap();
-    let vm = candle_nn::VarMap::new();
-    let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
-    let gn = unitedvln::gaussians::learned::pcd_unet::GroupNorm::new(32, 8, vb.pp("g")).unwrap();
-    let t = std::time::Instant::now();
-    let _y = gn.forward(&x).unwrap();
-    println!("gn {:.3}", t.elapsed().as_secs_f64());
-    let lin = candle_nn::linear(32, 32, vb.pp("l")).unwrap();
-    let t = std::time::Instant::now();
-    let _y = candle_nn::Module::forward(&lin, &x).unwrap();
-    println!("linear {:.3}", t.elapsed().as_secs_f64());
-    let idx = Tensor::from_vec((0..300_000u32).map(|i| i % 100_000).collect::<Vec<_>>(), 300_000, &dev).unwrap();
-    let t = std::time::Instant::now();
-    let _y = x.index_select(&idx, 0).unwrap();
-    println!("index_select {:.3}", t.elapsed().as_secs_f64());
-    let t = std::time::Instant::now();
-    let _y = candle_nn::ops::silu(&x).unwrap();
-    println!("silu {:.3}", t.elapsed().as_secs_f64());
 }
