@@ -2,6 +2,7 @@
 
 pub mod arrays;
 pub mod episodes;
+pub mod feature_cloud;
 pub mod gaussians;
 pub mod intervals;
 pub mod io;

@@ -1,3 +1,4 @@
-//! Renderers of future views: Gaussian splatting (and, later, volume rendering).
+//! Renderers of future views: Gaussian splatting and volume rendering of the feature cloud.
 
 pub mod splat;
+pub mod volume;

@@ -1,0 +1,438 @@
+//! The networks of the NeRF branch (φ1, φ2, φ3 of Eq. 8–11 and the view encoder φf of
+//! Eq. 13) on candle, every op with a backward, and volume compositing.
+//!
+//! With N_f the feature width of M, C the rendered feature width:
+//! - φ1(f_k, g_k) = W_f·f_k + W_p·g_k + b_1 ∈ R^C, g_k = [Δx, Δy, Δz, sin, cos, s] the
+//!   neighbour's geometric code ([`super::sampling`]). HNR adds a Linear(6→D)+LayerNorm
+//!   embedding of the same code to the feature; φ1 is that without the LayerNorm and with a
+//!   projection of the feature to C, so it is affine and Eq. 9's weighted sum moves inside
+//!   it: f′ = W_f·(Σ c_k f_k) + W_p·(Σ c_k g_k) + b_1·Σ c_k, computed as a sparse product
+//!   of the per-point projections W_f·f (each point of M projected once, not once per
+//!   neighbour).
+//! - φ2(f′, v): an MLP on [f′, v] (v the ray's unit world direction), ReLU hidden layers,
+//!   a linear output r ∈ R^C. Compositing is linear, so the rendered feature
+//!   Σ_j w_j r_j = W_out·(Σ_j w_j a_j) + b_out·Σ_j w_j is taken on the last hidden layer
+//!   a_j: the same numbers, with the widest product done once per ray, not per sample.
+//! - φ3: per neighbour, σ_k = softplus(u·ReLU(W_3·f_{q,h,k} + b_3) + c), and Eq. 11
+//!   σ = Σ_k γ_k·(w_k/Σw)·σ_k with γ_k = s_k, so density uses Eq. 9's weights c_k
+//!   (γ is undefined in the paper; the scale is the one per-point size M carries, and a
+//!   sample with no neighbour gets σ = 0 exactly). W_3·f_{q,h,k} = (W_3W_f)f_k + (W_3W_p)g_k
+//!   + W_3b_1 is again taken from per-point projections.
+//! - α_j = 1 − exp(−σ_jδ_j), T_j = exp(−Σ_{i<j} σ_iδ_i), w_j = T_jα_j (front to back).
+//! - φf: a pre-LayerNorm transformer encoder over the side² ray tokens of a view and a
+//!   class token, with learned position embeddings; the class token's final LayerNorm, then
+//!   a linear head, is the NeRF view embedding f_n.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use anyhow::{anyhow, bail, Context, Result};
+use candle_core::{DType, Device, Tensor, Var, D};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::rays::RayGrid;
+use super::sampling::Samples;
+use super::sparse::SparseRows;
+use crate::dataset::feature_cloud::FeatureCloud;
+
+/// Sizes of the networks (`[render.volume.network]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VolumeNetConfig {
+    /// Width of M's features (768: CLIP ViT-B/16 hidden tokens; 512 when projected).
+    pub feature: usize,
+    /// C: width of φ1's output, of the radiance r, of the rendered feature map and of φf.
+    pub width: usize,
+    /// Width of φ2's hidden layers.
+    pub radiance_hidden: usize,
+    /// Number of φ2's hidden layers (at least 1).
+    pub radiance_layers: usize,
+    /// Width of φ3's hidden layer.
+    pub density_hidden: usize,
+    /// Transformer layers of φf.
+    pub view_layers: usize,
+    /// Attention heads of φf (must divide `width`).
+    pub view_heads: usize,
+    /// Width of φf's feed-forward layers.
+    pub view_mlp: usize,
+    /// Width of the view embedding f_n (512: CLIP ViT-B/16's image embedding, the target).
+    pub embedding: usize,
+}
+
+impl Default for VolumeNetConfig {
+    fn default() -> Self {
+        VolumeNetConfig {
+            feature: 768,
+            width: 128,
+            radiance_hidden: 64,
+            radiance_layers: 2,
+            density_hidden: 16,
+            view_layers: 2,
+            view_heads: 4,
+            view_mlp: 256,
+            embedding: 512,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+enum Init {
+    /// U(−b, b), b = 1/√fan_in (PyTorch's Linear default).
+    Uniform(usize),
+    Ones,
+    Zeros,
+    Normal(f64),
+}
+
+impl VolumeNetConfig {
+    pub fn check(&self) -> Result<()> {
+        let positive = [
+            ("feature", self.feature),
+            ("width", self.width),
+            ("radiance_hidden", self.radiance_hidden),
+            ("radiance_layers", self.radiance_layers),
+            ("density_hidden", self.density_hidden),
+            ("view_heads", self.view_heads),
+            ("view_mlp", self.view_mlp),
+            ("embedding", self.embedding),
+        ];
+        for (name, v) in positive {
+            if v == 0 {
+                bail!("render.volume.network.{name} must be at least 1");
+            }
+        }
+        if self.width % self.view_heads != 0 {
+            bail!(
+                "render.volume.network: width {} is not a multiple of view_heads {}",
+                self.width,
+                self.view_heads
+            );
+        }
+        Ok(())
+    }
+
+    /// Every tensor of the networks with its shape, for a ray grid of `side × side`: these
+    /// are the names a safetensors file must hold.
+    pub fn tensor_shapes(&self, side: u32) -> Vec<(String, Vec<usize>)> {
+        self.tensors(side).into_iter().map(|(n, s, _)| (n, s)).collect()
+    }
+
+    fn tensors(&self, side: u32) -> Vec<(String, Vec<usize>, Init)> {
+        let (c, h, h3) = (self.width, self.radiance_hidden, self.density_hidden);
+        let tokens = (side * side) as usize + 1;
+        let mut t: Vec<(String, Vec<usize>, Init)> = Vec::new();
+        let linear = |t: &mut Vec<(String, Vec<usize>, Init)>, name: &str, out: usize, inp: usize| {
+            t.push((format!("{name}.weight"), vec![out, inp], Init::Uniform(inp)));
+            t.push((format!("{name}.bias"), vec![out], Init::Uniform(inp)));
+        };
+        t.push(("phi1.feature.weight".into(), vec![c, self.feature], Init::Uniform(self.feature)));
+        t.push(("phi1.position.weight".into(), vec![c, 6], Init::Uniform(6)));
+        t.push(("phi1.bias".into(), vec![c], Init::Uniform(self.feature)));
+        for l in 0..self.radiance_layers {
+            let inp = if l == 0 { c + 3 } else { h };
+            linear(&mut t, &format!("phi2.layers.{l}"), h, inp);
+        }
+        linear(&mut t, "phi2.out", c, h);
+        linear(&mut t, "phi3.hidden", h3, c);
+        linear(&mut t, "phi3.out", 1, h3);
+        t.push(("phi_f.class_token".into(), vec![c], Init::Normal(0.02)));
+        t.push(("phi_f.position_embedding".into(), vec![tokens, c], Init::Normal(0.02)));
+        for l in 0..self.view_layers {
+            let p = format!("phi_f.layers.{l}");
+            for norm in ["norm1", "norm2"] {
+                t.push((format!("{p}.{norm}.weight"), vec![c], Init::Ones));
+                t.push((format!("{p}.{norm}.bias"), vec![c], Init::Zeros));
+            }
+            linear(&mut t, &format!("{p}.attention.qkv"), 3 * c, c);
+            linear(&mut t, &format!("{p}.attention.out"), c, c);
+            linear(&mut t, &format!("{p}.mlp.fc1"), self.view_mlp, c);
+            linear(&mut t, &format!("{p}.mlp.fc2"), c, self.view_mlp);
+        }
+        t.push(("phi_f.norm.weight".into(), vec![c], Init::Ones));
+        t.push(("phi_f.norm.bias".into(), vec![c], Init::Zeros));
+        linear(&mut t, "phi_f.head", self.embedding, c);
+        t
+    }
+}
+
+/// The rays as rendered: tensors, so a loss on them backpropagates to the weights.
+pub struct RenderedRays {
+    /// (rays × C): the feature map F_f, ray order of the [`RayGrid`].
+    pub features: Tensor,
+    /// (rays × 1): Σ_j w_j, how much of the ray the feature cloud covers.
+    pub opacity: Tensor,
+    /// (rays × slots): w_j of every slot (0 where no sample was rendered).
+    pub weights: Tensor,
+}
+
+/// The weights of the NeRF branch.
+pub struct VolumeNet {
+    pub config: VolumeNetConfig,
+    pub side: u32,
+    tensors: HashMap<String, Tensor>,
+}
+
+impl VolumeNet {
+    /// Seeded random weights (deterministic: ChaCha8 from the seed, in the order of
+    /// [`VolumeNetConfig::tensor_shapes`]). For smoke runs and tests: the features mean nothing.
+    pub fn random(config: &VolumeNetConfig, side: u32, seed: u64, dtype: DType) -> Result<VolumeNet> {
+        config.check()?;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut tensors = HashMap::new();
+        for (name, shape, init) in config.tensors(side) {
+            let n: usize = shape.iter().product();
+            let values: Vec<f64> = (0..n)
+                .map(|_| match init {
+                    Init::Uniform(fan_in) => (2.0 * rng.random::<f64>() - 1.0) / (fan_in as f64).sqrt(),
+                    Init::Ones => 1.0,
+                    Init::Zeros => 0.0,
+                    Init::Normal(sd) => {
+                        let (u1, u2): (f64, f64) = (rng.random::<f64>().max(1e-12), rng.random());
+                        sd * (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+                    }
+                })
+                .collect();
+            tensors.insert(name, Tensor::from_vec(values, shape, &Device::Cpu)?.to_dtype(dtype)?);
+        }
+        Ok(VolumeNet { config: config.clone(), side, tensors })
+    }
+
+    /// From named tensors; every tensor of [`VolumeNetConfig::tensor_shapes`] must be there
+    /// with its shape (extra tensors are ignored).
+    pub fn from_tensors(
+        config: &VolumeNetConfig,
+        side: u32,
+        mut given: HashMap<String, Tensor>,
+        dtype: DType,
+        origin: &str,
+    ) -> Result<VolumeNet> {
+        config.check()?;
+        let mut tensors = HashMap::new();
+        for (name, shape) in config.tensor_shapes(side) {
+            let t = given.remove(&name).ok_or_else(|| {
+                anyhow!("{origin}: missing tensor '{name}' (shape {}); the sizes come from [render.volume]", shape_text(&shape))
+            })?;
+            if t.dims() != shape.as_slice() {
+                bail!(
+                    "{origin}: tensor '{name}' has shape {}, the configured network wants {}",
+                    shape_text(t.dims()),
+                    shape_text(&shape)
+                );
+            }
+            tensors.insert(name, t.to_dtype(dtype)?);
+        }
+        Ok(VolumeNet { config: config.clone(), side, tensors })
+    }
+
+    /// A safetensors file with the names of [`VolumeNetConfig::tensor_shapes`].
+    pub fn load(path: &Path, config: &VolumeNetConfig, side: u32, dtype: DType) -> Result<VolumeNet> {
+        let given = candle_core::safetensors::load(path, &Device::Cpu)
+            .map_err(|e| anyhow!("{}: not a readable safetensors file: {e}", path.display()))?;
+        Self::from_tensors(config, side, given, dtype, &path.display().to_string())
+    }
+
+    pub fn save(&self, path: &Path) -> Result<()> {
+        candle_core::safetensors::save(&self.tensors, path).with_context(|| format!("writing {}", path.display()))
+    }
+
+    /// A copy whose tensors are trainable variables, and the variables by name.
+    pub fn trainable(&self) -> Result<(VolumeNet, Vec<(String, Var)>)> {
+        let mut tensors = HashMap::new();
+        let mut vars = Vec::new();
+        for (name, _) in self.config.tensor_shapes(self.side) {
+            let v = Var::from_tensor(&self.tensors[&name])?;
+            tensors.insert(name.clone(), v.as_tensor().clone());
+            vars.push((name, v));
+        }
+        Ok((VolumeNet { config: self.config.clone(), side: self.side, tensors }, vars))
+    }
+
+    pub fn tensor(&self, name: &str) -> &Tensor {
+        self.tensors.get(name).unwrap_or_else(|| panic!("internal: no volume tensor {name}"))
+    }
+
+    pub fn dtype(&self) -> DType {
+        self.tensor("phi1.bias").dtype()
+    }
+
+    fn linear(&self, x: &Tensor, name: &str) -> Result<Tensor> {
+        let w = self.tensor(&format!("{name}.weight"));
+        let b = self.tensor(&format!("{name}.bias"));
+        Ok(x.matmul(&w.t()?)?.broadcast_add(b)?)
+    }
+
+    fn data(&self, values: Vec<f64>, shape: (usize, usize)) -> Result<Tensor> {
+        Ok(Tensor::from_vec(values, shape, &Device::Cpu)?.to_dtype(self.dtype())?)
+    }
+
+    /// Eq. 8–11 and compositing for every sample of every ray in one pass: each layer is one
+    /// matrix product over all samples (or all neighbours, for φ3).
+    pub fn render_rays(&self, cloud: &FeatureCloud, samples: &Samples, rays: &RayGrid) -> Result<RenderedRays> {
+        let cfg = &self.config;
+        if cloud.width != cfg.feature {
+            bail!(
+                "the feature cloud's features are {} wide, render.volume.network.feature is {}",
+                cloud.width,
+                cfg.feature
+            );
+        }
+        let (s_count, nnz) = (samples.len(), samples.point.len());
+        // Points of M that some sample aggregates, projected by W_f once each.
+        let mut compact = vec![u32::MAX; cloud.len()];
+        let mut used: Vec<u32> = Vec::new();
+        for &i in &samples.point {
+            if compact[i as usize] == u32::MAX {
+                compact[i as usize] = used.len() as u32;
+                used.push(i);
+            }
+        }
+        let mut feats = Vec::with_capacity(used.len() * cloud.width);
+        for &i in &used {
+            feats.extend_from_slice(cloud.feature(i as usize));
+        }
+        let feats = Tensor::from_vec(feats, (used.len(), cloud.width), &Device::Cpu)?.to_dtype(self.dtype())?;
+        let w_f = self.tensor("phi1.feature.weight");
+        let w_p = self.tensor("phi1.position.weight");
+        let b_1 = self.tensor("phi1.bias");
+        let projected = feats.matmul(&w_f.t()?)?; // (U × C)
+        let neighbour_points: Vec<u32> = samples.point.iter().map(|&i| compact[i as usize]).collect();
+        let aggregate = SparseRows::new(used.len(), samples.offsets.clone(), neighbour_points.clone(), samples.weight.clone());
+
+        // Eq. 9: f′ = W_f Σc f + W_p Σc g + b_1 Σc.
+        let mut sum_geometry = vec![0f64; s_count * 6];
+        let mut sum_weight = vec![0f64; s_count];
+        for s in 0..s_count {
+            for e in samples.neighbours(s) {
+                let c = samples.weight[e];
+                sum_weight[s] += c;
+                for a in 0..6 {
+                    sum_geometry[s * 6 + a] += c * samples.geometry[e][a];
+                }
+            }
+        }
+        let sum_geometry = self.data(sum_geometry, (s_count, 6))?;
+        let sum_weight = self.data(sum_weight, (s_count, 1))?;
+        let f_prime = (aggregate.apply(&projected)? + sum_geometry.matmul(&w_p.t()?)?)?
+            .add(&sum_weight.broadcast_mul(&b_1.unsqueeze(0)?)?)?;
+
+        // φ2's hidden layers on [f′, v].
+        let mut view = Vec::with_capacity(s_count * 3);
+        for s in 0..s_count {
+            view.extend_from_slice(&rays.unit[samples.ray_of(s)]);
+        }
+        let mut hidden = Tensor::cat(&[&f_prime, &self.data(view, (s_count, 3))?], 1)?;
+        for l in 0..cfg.radiance_layers {
+            hidden = self.linear(&hidden, &format!("phi2.layers.{l}"))?.relu()?;
+        }
+
+        // φ3 per neighbour, from per-point projections (Eq. 11).
+        let w_3 = self.tensor("phi3.hidden.weight");
+        let b_3 = self.tensor("phi3.hidden.bias");
+        let point_term = projected.matmul(&w_3.t()?)?; // (U × H3)
+        let geometry_matrix = w_3.matmul(w_p)?; // (H3 × 6)
+        let constant = (w_3.matmul(&b_1.unsqueeze(1)?)?.squeeze(1)? + b_3)?;
+        let flat: Vec<f64> = samples.geometry.iter().flatten().copied().collect();
+        let geometry = self.data(flat, (nnz, 6))?;
+        let gather = SparseRows::gather(used.len(), neighbour_points, vec![1.0; nnz]);
+        let pre = (gather.apply(&point_term)? + geometry.matmul(&geometry_matrix.t()?)?)?.broadcast_add(&constant)?;
+        let logit = self.linear(&pre.relu()?, "phi3.out")?;
+        let per_neighbour = softplus(&logit)?; // (NNZ × 1)
+        let identity: Vec<u32> = (0..nnz as u32).collect();
+        let sigma = SparseRows::new(nnz, samples.offsets.clone(), identity, samples.weight.clone()).apply(&per_neighbour)?;
+
+        // Compositing over each ray's slots.
+        let (rays_n, slots) = (samples.rays, samples.slots);
+        let mut slot_offsets = vec![0u32; rays_n * slots + 1];
+        for &slot in &samples.slot {
+            slot_offsets[slot as usize + 1] += 1;
+        }
+        for i in 0..rays_n * slots {
+            slot_offsets[i + 1] += slot_offsets[i];
+        }
+        let into_slots =
+            SparseRows::new(s_count, slot_offsets, (0..s_count as u32).collect(), samples.delta.clone());
+        let optical = into_slots.apply(&sigma)?.reshape((rays_n, slots))?; // σδ per slot
+        let strict_upper = (Tensor::triu2(slots, self.dtype(), &Device::Cpu)? - Tensor::eye(slots, self.dtype(), &Device::Cpu)?)?;
+        let before = optical.matmul(&strict_upper)?; // Σ_{i<j} σ_i δ_i
+        let transmittance = before.neg()?.exp()?;
+        let alpha = (1.0 - optical.neg()?.exp()?)?;
+        let weights = (transmittance * alpha)?;
+        let from_slots = SparseRows::gather(rays_n * slots, samples.slot.clone(), vec![1.0; s_count]);
+        let sample_weight = from_slots.apply(&weights.reshape((rays_n * slots, 1))?)?; // (S × 1)
+        let mut ray_offsets = vec![0u32; rays_n + 1];
+        for s in 0..s_count {
+            ray_offsets[samples.ray_of(s) + 1] += 1;
+        }
+        for r in 0..rays_n {
+            ray_offsets[r + 1] += ray_offsets[r];
+        }
+        let per_ray = SparseRows::new(s_count, ray_offsets, (0..s_count as u32).collect(), vec![1.0; s_count]);
+        let composited = per_ray.apply(&hidden.broadcast_mul(&sample_weight)?)?; // (R × H)
+        let opacity = per_ray.apply(&sample_weight)?; // (R × 1)
+        let w_out = self.tensor("phi2.out.weight");
+        let b_out = self.tensor("phi2.out.bias");
+        let features = composited.matmul(&w_out.t()?)?.add(&opacity.broadcast_mul(&b_out.unsqueeze(0)?)?)?;
+        Ok(RenderedRays { features, opacity, weights })
+    }
+
+    /// φf: the view embedding f_n of each view from its (side² × C) rendered feature map;
+    /// `features` is (views · side² × C) in ray order. Returns (views × embedding).
+    pub fn embed_views(&self, features: &Tensor) -> Result<Tensor> {
+        let cfg = &self.config;
+        let c = cfg.width;
+        let tokens = (self.side * self.side) as usize;
+        let views = features.dim(0)? / tokens;
+        if views * tokens != features.dim(0)? {
+            bail!("internal: {} rays are not whole views of {tokens}", features.dim(0)?);
+        }
+        let grid = features.reshape((views, tokens, c))?;
+        let class = self.tensor("phi_f.class_token").reshape((1, 1, c))?.broadcast_as((views, 1, c))?;
+        let mut x = Tensor::cat(&[&class.contiguous()?, &grid], 1)?
+            .broadcast_add(&self.tensor("phi_f.position_embedding").unsqueeze(0)?)?;
+        let n = tokens + 1;
+        let heads = cfg.view_heads;
+        let dh = c / heads;
+        for l in 0..cfg.view_layers {
+            let p = format!("phi_f.layers.{l}");
+            let y = self.layer_norm(&x, &format!("{p}.norm1"))?;
+            let qkv = self.linear(&y, &format!("{p}.attention.qkv"))?; // (V, N, 3C)
+            let split = |k: usize| -> Result<Tensor> {
+                Ok(qkv.narrow(2, k * c, c)?.reshape((views, n, heads, dh))?.transpose(1, 2)?.contiguous()?)
+            };
+            let (q, k, v) = (split(0)?, split(1)?, split(2)?);
+            let scores = (q.matmul(&k.t()?)? / (dh as f64).sqrt())?;
+            let attention = candle_nn::ops::softmax(&scores, D::Minus1)?;
+            let mixed = attention.matmul(&v)?.transpose(1, 2)?.contiguous()?.reshape((views, n, c))?;
+            x = (x + self.linear(&mixed, &format!("{p}.attention.out"))?)?;
+            let y = self.layer_norm(&x, &format!("{p}.norm2"))?;
+            let y = self.linear(&self.linear(&y, &format!("{p}.mlp.fc1"))?.gelu_erf()?, &format!("{p}.mlp.fc2"))?;
+            x = (x + y)?;
+        }
+        let x = self.layer_norm(&x, "phi_f.norm")?;
+        let class_out = x.narrow(1, 0, 1)?.squeeze(1)?;
+        self.linear(&class_out, "phi_f.head")
+    }
+
+    /// LayerNorm over the last dimension (eps 1e-5) from differentiable ops.
+    fn layer_norm(&self, x: &Tensor, name: &str) -> Result<Tensor> {
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let centred = x.broadcast_sub(&mean)?;
+        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
+        let normed = centred.broadcast_div(&(var + 1e-5)?.sqrt()?)?;
+        Ok(normed
+            .broadcast_mul(self.tensor(&format!("{name}.weight")))?
+            .broadcast_add(self.tensor(&format!("{name}.bias")))?)
+    }
+}
+
+/// softplus(x) = max(x, 0) + log(1 + exp(−|x|)), stable for any x.
+fn softplus(x: &Tensor) -> Result<Tensor> {
+    Ok((x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?)?)
+}
+
+fn shape_text(shape: &[usize]) -> String {
+    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
+    format!("({})", dims.join(", "))
+}

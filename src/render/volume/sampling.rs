@@ -1,0 +1,340 @@
+//! The discrete half of the renderer: which samples of each ray are rendered and which
+//! points of M each one aggregates (supp. A.3).
+//!
+//! - *Search*: a sample with no point of M within R̂ is skipped. An occupancy grid of
+//!   cubes (edge R̂/4) answers most samples at once: a cube whose centre is within
+//!   R̂ − half-diagonal of a point is wholly occupied, one farther than R̂ + half-diagonal
+//!   is wholly empty; only samples in the cubes between ask the KD-tree for their nearest
+//!   point. The answer is the exact one (the cubes only skip the question), so skipped
+//!   samples are exactly those with no neighbour.
+//! - *Query*: the K nearest points within R (kiddo), ordered by (distance, index).
+//! - Each neighbour k of a sample p gets Eq. 9's weight c_k = s_k·w_k/Σw, w_k =
+//!   1/‖h_k − p‖, and the geometric code φ1 reads: (h_k − p in the view's camera frame,
+//!   sin and cos of θ_k − ψ with ψ the ray's yaw, s_k).
+//!
+//! Distances and weights are f64 (from the f32 cloud); the KD-tree proposes candidates in f32.
+
+use std::num::NonZeroUsize;
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use rayon::prelude::*;
+
+use super::rays::{sample_depths, RayGrid};
+use super::{Sampling, VolumeSettings};
+use crate::dataset::feature_cloud::FeatureCloud;
+
+/// Distances below this (metres) count as this in w = 1/‖h − p‖, so a sample that lands on
+/// a point gets a large finite weight rather than an infinite one.
+pub const MIN_DISTANCE: f64 = 1e-3;
+
+/// δ of the last sample of a ray in HNR's variant (its code's 1e10: the last sample takes
+/// whatever transmittance is left).
+pub const HNR_LAST_DELTA: f64 = 1e10;
+
+/// Points of M with a KD-tree over their positions.
+pub struct CloudIndex<'a> {
+    pub cloud: &'a FeatureCloud,
+    tree: Option<ImmutableKdTree<f32, 3>>,
+}
+
+impl<'a> CloudIndex<'a> {
+    pub fn new(cloud: &'a FeatureCloud) -> Self {
+        let tree = if cloud.is_empty() {
+            None
+        } else {
+            Some(ImmutableKdTree::new_from_slice(&cloud.xyz).expect("feature-cloud positions are checked finite"))
+        };
+        CloudIndex { cloud, tree }
+    }
+
+    fn distance(&self, i: usize, p: &[f64; 3]) -> f64 {
+        let h = self.cloud.xyz[i];
+        ((h[0] as f64 - p[0]).powi(2) + (h[1] as f64 - p[1]).powi(2) + (h[2] as f64 - p[2]).powi(2)).sqrt()
+    }
+
+    /// Distance from `p` to its nearest point (infinite for an empty cloud).
+    pub fn nearest_distance(&self, p: &[f64; 3]) -> f64 {
+        let Some(tree) = &self.tree else { return f64::INFINITY };
+        let q = [p[0] as f32, p[1] as f32, p[2] as f32];
+        let r = tree.query(&q).nearest_one::<SquaredEuclidean<f32>>().execute();
+        self.distance(r.item as usize, p)
+    }
+
+    /// The `k` nearest points within `radius` of `p` (distance ≤ radius), as (distance,
+    /// index) ascending, ties to the lower index.
+    pub fn nearest_within(&self, p: &[f64; 3], k: usize, radius: f64) -> Vec<(f64, u32)> {
+        let (Some(tree), Some(k)) = (&self.tree, NonZeroUsize::new(k)) else { return Vec::new() };
+        let q = [p[0] as f32, p[1] as f32, p[2] as f32];
+        let found = tree.query(&q).nearest_n::<SquaredEuclidean<f32>>(k).unsorted().execute();
+        let mut out: Vec<(f64, u32)> = found
+            .iter()
+            .map(|r| (self.distance(r.item as usize, p), r.item as u32))
+            .filter(|&(d, _)| d <= radius)
+            .collect();
+        out.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        out
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Cell {
+    Occupied,
+    Empty,
+    /// Some of the cube is within R̂ of a point, some may not be: ask per sample.
+    Boundary,
+}
+
+/// The search's occupancy cubes over the cells the rays pass through.
+struct Occupancy {
+    edge: f64,
+    cells: crate::stq::CellMap<(i32, i32, i32), Cell>,
+}
+
+impl Occupancy {
+    fn key(&self, p: &[f64; 3]) -> (i32, i32, i32) {
+        let e = self.edge;
+        ((p[0] / e).floor() as i32, (p[1] / e).floor() as i32, (p[2] / e).floor() as i32)
+    }
+
+    fn build(index: &CloudIndex, rays: &RayGrid, depths: &[f64], radius: f64) -> Occupancy {
+        let mut occ = Occupancy { edge: radius / 4.0, cells: Default::default() };
+        // The distinct cells along each ray (consecutive samples mostly share one).
+        let mut keys: Vec<(i32, i32, i32)> = (0..rays.len())
+            .into_par_iter()
+            .flat_map_iter(|r| {
+                let mut out: Vec<(i32, i32, i32)> = Vec::new();
+                for &t in depths {
+                    let k = occ.key(&rays.point(r, t));
+                    if out.last() != Some(&k) {
+                        out.push(k);
+                    }
+                }
+                out
+            })
+            .collect();
+        keys.par_sort_unstable();
+        keys.dedup();
+        let half_diagonal = occ.edge * 3f64.sqrt() / 2.0;
+        // Margin for the f32 KD-tree picking a nearest point that is not the f64 nearest.
+        let margin = 1e-4;
+        let classes: Vec<Cell> = keys
+            .par_iter()
+            .with_min_len(256)
+            .map(|&(i, j, k)| {
+                let e = occ.edge;
+                let c = [(i as f64 + 0.5) * e, (j as f64 + 0.5) * e, (k as f64 + 0.5) * e];
+                let d = index.nearest_distance(&c);
+                if d + half_diagonal <= radius {
+                    Cell::Occupied
+                } else if d - half_diagonal - margin > radius {
+                    Cell::Empty
+                } else {
+                    Cell::Boundary
+                }
+            })
+            .collect();
+        occ.cells = keys.into_iter().zip(classes).collect();
+        occ
+    }
+}
+
+/// The samples to render and their neighbours, flattened: sample `i` belongs to slot
+/// `slot[i]` = ray · slots + position along the ray.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Samples {
+    pub rays: usize,
+    /// Slots per ray: the sample count (search-then-query, dense) or HNR's samples per ray.
+    pub slots: usize,
+    pub slot: Vec<u32>,
+    /// Planar depth of each sample.
+    pub depth: Vec<f64>,
+    /// δ of each sample in α = 1 − exp(−σδ).
+    pub delta: Vec<f64>,
+    /// Neighbours of sample i at `offsets[i]..offsets[i + 1]`.
+    pub offsets: Vec<u32>,
+    /// Index into M.
+    pub point: Vec<u32>,
+    /// c_k = s_k·w_k/Σw (Eq. 9, and Eq. 11 with γ_k = s_k).
+    pub weight: Vec<f64>,
+    /// φ1's geometric code of each neighbour: [Δx, Δy, Δz (camera frame), sin, cos, s].
+    pub geometry: Vec<[f64; 6]>,
+    /// Samples the search looked at (rays × samples per ray).
+    pub searched: usize,
+    /// Samples the query ran at.
+    pub queried: usize,
+}
+
+impl Samples {
+    pub fn len(&self) -> usize {
+        self.slot.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.slot.is_empty()
+    }
+
+    pub fn ray_of(&self, sample: usize) -> usize {
+        self.slot[sample] as usize / self.slots
+    }
+
+    pub fn neighbours(&self, sample: usize) -> std::ops::Range<usize> {
+        self.offsets[sample] as usize..self.offsets[sample + 1] as usize
+    }
+}
+
+/// One sample of one ray before flattening.
+struct RaySample {
+    position: u32,
+    depth: f64,
+    delta: f64,
+    neighbours: Vec<(f64, u32)>,
+}
+
+/// HNR's density proxy of a sample from its neighbour distances: 1/Σ_K d, a missing
+/// neighbour (fewer than K within R, or none at a skipped sample) counting as R.
+pub fn hnr_density(distances: &[f64], k: usize, radius: f64) -> f64 {
+    let missing = k.saturating_sub(distances.len()) as f64;
+    1.0 / (distances.iter().sum::<f64>() + missing * radius)
+}
+
+/// Local maxima as `scipy.signal.find_peaks` finds them with no conditions: strictly
+/// greater than the left neighbour, then equal for a plateau, then strictly greater than
+/// the right one; a plateau's peak is its middle (the left one of two); the ends are never peaks.
+pub fn find_peaks(x: &[f64]) -> Vec<usize> {
+    let mut peaks = Vec::new();
+    if x.len() < 3 {
+        return peaks;
+    }
+    let last = x.len() - 1;
+    let mut i = 1;
+    while i < last {
+        if x[i - 1] < x[i] {
+            let mut ahead = i + 1;
+            while ahead < last && x[ahead] == x[i] {
+                ahead += 1;
+            }
+            if x[ahead] < x[i] {
+                peaks.push((i + ahead - 1) / 2);
+                i = ahead;
+            }
+        }
+        i += 1;
+    }
+    peaks
+}
+
+/// HNR's choice of `n` samples of a ray from the density proxy (notes §1.6 step 4):
+/// k = max(n/2, n − #peaks) samples of highest density (ties to the nearer sample), then
+/// the first n − k peaks by depth, sorted by depth. A sample can be picked twice (a peak
+/// is often also among the densest); HNR renders it twice, and so does this.
+pub fn hnr_pick(density: &[f64], n: usize) -> Vec<usize> {
+    let peaks = find_peaks(density);
+    let k = (n / 2).max(n.saturating_sub(peaks.len())).min(density.len());
+    let mut order: Vec<usize> = (0..density.len()).collect();
+    order.sort_by(|&a, &b| density[b].total_cmp(&density[a]).then(a.cmp(&b)));
+    let mut picked: Vec<usize> = order[..k].to_vec();
+    picked.extend(peaks.iter().take(n - k));
+    picked.sort_unstable();
+    picked
+}
+
+/// Chooses each ray's samples and their neighbours.
+pub fn sample_rays(index: &CloudIndex, rays: &RayGrid, settings: &VolumeSettings) -> Samples {
+    let depths = sample_depths(settings.near, settings.far, settings.samples);
+    let spacing = if depths.len() > 1 { depths[1] - depths[0] } else { settings.far - settings.near };
+    let (k, radius) = (settings.neighbours, settings.query_radius);
+    let search = match settings.sampling {
+        Sampling::Dense => None,
+        Sampling::SearchThenQuery | Sampling::Hnr => {
+            Some(Occupancy::build(index, rays, &depths, settings.search_radius))
+        }
+    };
+    let occupied = |p: &[f64; 3]| -> bool {
+        let Some(occ) = &search else { return true };
+        match occ.cells.get(&occ.key(p)).copied().unwrap_or(Cell::Boundary) {
+            Cell::Occupied => true,
+            Cell::Empty => false,
+            Cell::Boundary => index.nearest_distance(p) <= settings.search_radius,
+        }
+    };
+    let per_ray: Vec<(Vec<RaySample>, usize)> = (0..rays.len())
+        .into_par_iter()
+        .with_min_len(8)
+        .map(|r| {
+            let mut out = Vec::new();
+            let mut queried = 0;
+            match settings.sampling {
+                Sampling::SearchThenQuery | Sampling::Dense => {
+                    for (j, &t) in depths.iter().enumerate() {
+                        let p = rays.point(r, t);
+                        if !occupied(&p) {
+                            continue;
+                        }
+                        queried += 1;
+                        let neighbours = index.nearest_within(&p, k, radius);
+                        out.push(RaySample { position: j as u32, depth: t, delta: spacing, neighbours });
+                    }
+                }
+                Sampling::Hnr => {
+                    let mut found: Vec<Vec<(f64, u32)>> = Vec::with_capacity(depths.len());
+                    for &t in &depths {
+                        let p = rays.point(r, t);
+                        found.push(if occupied(&p) {
+                            queried += 1;
+                            index.nearest_within(&p, k, radius)
+                        } else {
+                            Vec::new()
+                        });
+                    }
+                    let density: Vec<f64> = found
+                        .iter()
+                        .map(|nb| hnr_density(&nb.iter().map(|e| e.0).collect::<Vec<_>>(), k, radius))
+                        .collect();
+                    let picked = hnr_pick(&density, settings.hnr_samples_per_ray);
+                    for (i, &j) in picked.iter().enumerate() {
+                        let delta = match picked.get(i + 1) {
+                            Some(&next) => depths[next] - depths[j],
+                            None => HNR_LAST_DELTA,
+                        };
+                        out.push(RaySample { position: i as u32, depth: depths[j], delta, neighbours: found[j].clone() });
+                    }
+                }
+            }
+            (out, queried)
+        })
+        .collect();
+
+    let slots = match settings.sampling {
+        Sampling::Hnr => settings.hnr_samples_per_ray,
+        _ => depths.len(),
+    };
+    let mut s = Samples { rays: rays.len(), slots, searched: rays.len() * depths.len(), ..Samples::default() };
+    s.offsets.push(0);
+    let cloud = index.cloud;
+    for (r, (samples, queried)) in per_ray.into_iter().enumerate() {
+        s.queried += queried;
+        let rot = rays.world_to_camera[rays.view_of(r)];
+        let yaw = rays.yaw[r];
+        for rs in samples {
+            let p = rays.point(r, rs.depth);
+            s.slot.push((r * slots) as u32 + rs.position);
+            s.depth.push(rs.depth);
+            s.delta.push(rs.delta);
+            let inv: Vec<f64> = rs.neighbours.iter().map(|&(d, _)| 1.0 / d.max(MIN_DISTANCE)).collect();
+            let total: f64 = inv.iter().sum();
+            for (&(_, i), w) in rs.neighbours.iter().zip(&inv) {
+                let i = i as usize;
+                let h = cloud.xyz[i];
+                let delta = [h[0] as f64 - p[0], h[1] as f64 - p[1], h[2] as f64 - p[2]];
+                let cam = [0, 1, 2].map(|a| rot[a][0] * delta[0] + rot[a][1] * delta[1] + rot[a][2] * delta[2]);
+                let rel = cloud.theta[i] as f64 - yaw;
+                let scale = cloud.scale[i] as f64;
+                s.point.push(i as u32);
+                s.weight.push(scale * w / total);
+                s.geometry.push([cam[0], cam[1], cam[2], rel.sin(), rel.cos(), scale]);
+            }
+            s.offsets.push(s.point.len() as u32);
+        }
+    }
+    s
+}
