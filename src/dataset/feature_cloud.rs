@@ -65,11 +65,10 @@ impl FeatureCloud {
             if cloud.width == 0 {
                 cloud.width = width;
             }
-            let values = feature
-                .values()
-                .as_any()
-                .downcast_ref::<Float32Array>()
-                .ok_or_else(|| anyhow::anyhow!("{}: column 'feature' does not hold float32 values", part.display()))?;
+            let values =
+                feature.values().as_any().downcast_ref::<Float32Array>().ok_or_else(|| {
+                    anyhow::anyhow!("{}: column 'feature' does not hold float32 values", part.display())
+                })?;
             for r in 0..batch.num_rows() {
                 let at = row + r;
                 if ids.value(r) != episode || steps.value(r) > step {

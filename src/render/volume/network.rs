@@ -104,11 +104,7 @@ impl VolumeNetConfig {
             }
         }
         if self.width % self.view_heads != 0 {
-            bail!(
-                "render.volume.network: width {} is not a multiple of view_heads {}",
-                self.width,
-                self.view_heads
-            );
+            bail!("render.volume.network: width {} is not a multiple of view_heads {}", self.width, self.view_heads);
         }
         Ok(())
     }
@@ -212,7 +208,10 @@ impl VolumeNet {
         let mut tensors = HashMap::new();
         for (name, shape) in config.tensor_shapes(side) {
             let t = given.remove(&name).ok_or_else(|| {
-                anyhow!("{origin}: missing tensor '{name}' (shape {}); the sizes come from [render.volume]", shape_text(&shape))
+                anyhow!(
+                    "{origin}: missing tensor '{name}' (shape {}); the sizes come from [render.volume]",
+                    shape_text(&shape)
+                )
             })?;
             if t.dims() != shape.as_slice() {
                 bail!(
@@ -249,6 +248,11 @@ impl VolumeNet {
         Ok((VolumeNet { config: self.config.clone(), side: self.side, tensors }, vars))
     }
 
+    /// Every tensor by name.
+    pub fn tensors(&self) -> &HashMap<String, Tensor> {
+        &self.tensors
+    }
+
     pub fn tensor(&self, name: &str) -> &Tensor {
         self.tensors.get(name).unwrap_or_else(|| panic!("internal: no volume tensor {name}"))
     }
@@ -260,7 +264,7 @@ impl VolumeNet {
     fn linear(&self, x: &Tensor, name: &str) -> Result<Tensor> {
         let w = self.tensor(&format!("{name}.weight"));
         let b = self.tensor(&format!("{name}.bias"));
-        Ok(x.matmul(&w.t()?)?.broadcast_add(b)?)
+        Ok(x.broadcast_matmul(&w.t()?)?.broadcast_add(b)?)
     }
 
     fn data(&self, values: Vec<f64>, shape: (usize, usize)) -> Result<Tensor> {
@@ -298,7 +302,8 @@ impl VolumeNet {
         let b_1 = self.tensor("phi1.bias");
         let projected = feats.matmul(&w_f.t()?)?; // (U × C)
         let neighbour_points: Vec<u32> = samples.point.iter().map(|&i| compact[i as usize]).collect();
-        let aggregate = SparseRows::new(used.len(), samples.offsets.clone(), neighbour_points.clone(), samples.weight.clone());
+        let aggregate =
+            SparseRows::new(used.len(), samples.offsets.clone(), neighbour_points.clone(), samples.weight.clone());
 
         // Eq. 9: f′ = W_f Σc f + W_p Σc g + b_1 Σc.
         let mut sum_geometry = vec![0f64; s_count * 6];
@@ -340,7 +345,8 @@ impl VolumeNet {
         let logit = self.linear(&pre.relu()?, "phi3.out")?;
         let per_neighbour = softplus(&logit)?; // (NNZ × 1)
         let identity: Vec<u32> = (0..nnz as u32).collect();
-        let sigma = SparseRows::new(nnz, samples.offsets.clone(), identity, samples.weight.clone()).apply(&per_neighbour)?;
+        let sigma =
+            SparseRows::new(nnz, samples.offsets.clone(), identity, samples.weight.clone()).apply(&per_neighbour)?;
 
         // Compositing over each ray's slots.
         let (rays_n, slots) = (samples.rays, samples.slots);
@@ -351,10 +357,10 @@ impl VolumeNet {
         for i in 0..rays_n * slots {
             slot_offsets[i + 1] += slot_offsets[i];
         }
-        let into_slots =
-            SparseRows::new(s_count, slot_offsets, (0..s_count as u32).collect(), samples.delta.clone());
+        let into_slots = SparseRows::new(s_count, slot_offsets, (0..s_count as u32).collect(), samples.delta.clone());
         let optical = into_slots.apply(&sigma)?.reshape((rays_n, slots))?; // σδ per slot
-        let strict_upper = (Tensor::triu2(slots, self.dtype(), &Device::Cpu)? - Tensor::eye(slots, self.dtype(), &Device::Cpu)?)?;
+        let strict_upper =
+            (Tensor::triu2(slots, self.dtype(), &Device::Cpu)? - Tensor::eye(slots, self.dtype(), &Device::Cpu)?)?;
         let before = optical.matmul(&strict_upper)?; // Σ_{i<j} σ_i δ_i
         let transmittance = before.neg()?.exp()?;
         let alpha = (1.0 - optical.neg()?.exp()?)?;

@@ -296,7 +296,12 @@ pub fn sample_rays(index: &CloudIndex, rays: &RayGrid, settings: &VolumeSettings
                             Some(&next) => depths[next] - depths[j],
                             None => HNR_LAST_DELTA,
                         };
-                        out.push(RaySample { position: i as u32, depth: depths[j], delta, neighbours: found[j].clone() });
+                        out.push(RaySample {
+                            position: i as u32,
+                            depth: depths[j],
+                            delta,
+                            neighbours: found[j].clone(),
+                        });
                     }
                 }
             }

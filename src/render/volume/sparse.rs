@@ -28,7 +28,13 @@ impl SparseRows {
         assert_eq!(*offsets.last().expect("non-empty") as usize, index.len());
         assert_eq!(index.len(), weight.len());
         assert!(index.iter().all(|&i| (i as usize) < sources), "sparse index out of range");
-        SparseRows { rows: offsets.len() - 1, sources, offsets: offsets.into(), index: index.into(), weight: weight.into() }
+        SparseRows {
+            rows: offsets.len() - 1,
+            sources,
+            offsets: offsets.into(),
+            index: index.into(),
+            weight: weight.into(),
+        }
     }
 
     /// Rows with one entry each: output row r = weight[r] · input[index[r]].
@@ -127,7 +133,12 @@ impl CustomOp1 for SparseRows {
         let dims = layout.dims();
         let (sources, width) = match dims {
             [s, w] => (*s, *w),
-            _ => return Err(candle_core::Error::Msg(format!("sparse-rows: a 2-d input is needed, got {} dims", dims.len()))),
+            _ => {
+                return Err(candle_core::Error::Msg(format!(
+                    "sparse-rows: a 2-d input is needed, got {} dims",
+                    dims.len()
+                )))
+            }
         };
         if sources != self.sources {
             return Err(candle_core::Error::Msg(format!(
