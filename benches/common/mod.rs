@@ -3,6 +3,7 @@
 use unitedvln::pipeline::PipelineConfig;
 use unitedvln::sim::episode::step_headings;
 use unitedvln::stages::project::simulated_step_points;
+use unitedvln::sim::House;
 use unitedvln::world::simulator::{plan_scene, scene_house};
 
 /// A step: camera centre, new points, their colours.
@@ -31,9 +32,19 @@ fn along(pts: &[[f64; 3]], n: usize) -> Vec<[f64; 3]> {
 /// The longest planned episode of scene 0 with `simulator.max_steps = n`; a house too small
 /// for `n` waypoints 2 m apart gets its path walked in `n` evenly spaced steps instead.
 /// Returns a description and the steps.
+#[allow(dead_code)]
 pub fn episode(cfg: &mut PipelineConfig, n: usize) -> (String, Vec<Step>) {
-    cfg.simulator.max_steps = n as i64;
     let rig = cfg.rig();
+    let (what, house, poses) = episode_poses(cfg, n);
+    let steps =
+        poses.iter().map(|&(p, h)| simulated_step_points(&house.scene, &rig, p, h)).collect();
+    (what, steps)
+}
+
+/// The agent poses (floor position, heading) of [`episode`]'s steps, with the house and a
+/// description.
+pub fn episode_poses(cfg: &mut PipelineConfig, n: usize) -> (String, House, Vec<([f64; 3], f64)>) {
+    cfg.simulator.max_steps = n as i64;
     let house = scene_house(cfg, 0);
     let ep = plan_scene(cfg, 0, &house)
         .unwrap()
@@ -44,7 +55,6 @@ pub fn episode(cfg: &mut PipelineConfig, n: usize) -> (String, Vec<Step>) {
     let planned = ep.waypoints.len();
     let waypoints = if planned == n { ep.waypoints.clone() } else { along(&ep.waypoints, n) };
     let headings = step_headings(ep.headings[0], &waypoints);
-    let steps =
-        waypoints.iter().zip(&headings).map(|(&p, &h)| simulated_step_points(&house.scene, &rig, p, h)).collect();
-    (format!("episode: {planned} planned waypoints, {n} steps over {:.1} m", ep.geodesic_distance), steps)
+    let what = format!("episode: {planned} planned waypoints, {n} steps over {:.1} m", ep.geodesic_distance);
+    (what, house, waypoints.into_iter().zip(headings).collect())
 }
