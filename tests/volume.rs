@@ -12,7 +12,7 @@ use unitedvln::dataset::feature_cloud::FeatureCloud;
 use unitedvln::geometry::{Intrinsics, Pose};
 use unitedvln::render::volume::sampling::{find_peaks, hnr_density, hnr_pick, sample_rays};
 use unitedvln::render::volume::{
-    CloudIndex, RayGrid, Sampling, VolumeNet, VolumeNetConfig, VolumeRenderer, VolumeSettings,
+    CloudIndex, RayGrid, RenderPath, Sampling, VolumeNet, VolumeNetConfig, VolumeRenderer, VolumeSettings,
 };
 
 fn tiny_network(feature: usize) -> VolumeNetConfig {
@@ -535,4 +535,29 @@ fn weights_round_trip_through_safetensors_and_bad_files_are_named() {
     let other = small_cloud(8, 5, 1);
     let err = VolumeRenderer::new(&r).unwrap().render(&other, &[camera(0.0)]).err().unwrap().to_string();
     assert!(err.contains("5 wide") && err.contains("network.feature is 6"), "{err}");
+}
+
+#[test]
+fn the_fused_inference_path_equals_the_autograd_path() {
+    let cloud = small_cloud(64, 6, 23);
+    let cameras = [camera(0.0), camera(0.7), camera(-0.5)];
+    for settings in [tiny_settings(4), VolumeSettings { rays: 4, network: tiny_network(6), ..VolumeSettings::hnr() }] {
+        let net = VolumeNet::random(&settings.network, 4, 8, DType::F32).unwrap();
+        assert_eq!(net.default_path(), RenderPath::Fused);
+        let rays = RayGrid::new(&cameras, 4);
+        let index = CloudIndex::new(&cloud);
+        let samples = sample_rays(&index, &rays, &settings);
+        let a = net.render_rays_with(&cloud, &samples, &rays, RenderPath::Fused).unwrap();
+        let b = net.render_rays_with(&cloud, &samples, &rays, RenderPath::Autograd).unwrap();
+        for (x, y) in [(&a.features, &b.features), (&a.opacity, &b.opacity), (&a.weights, &b.weights)] {
+            let (x, y) = (values(x), values(y));
+            assert_eq!(x.len(), y.len());
+            for (i, (p, q)) in x.iter().zip(&y).enumerate() {
+                assert!(close(*p, *q, 1e-5), "{} entry {i}: fused {p}, autograd {q}", settings.rays);
+            }
+        }
+        assert!(values(&a.opacity).iter().any(|&o| o > 0.01));
+        let (trainable, _) = net.trainable().unwrap();
+        assert_eq!(trainable.default_path(), RenderPath::Autograd, "variables render through candle's ops");
+    }
 }

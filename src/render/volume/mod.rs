@@ -18,7 +18,7 @@ use anyhow::{bail, Result};
 use candle_core::DType;
 use serde::{Deserialize, Serialize};
 
-pub use network::{RenderedRays, VolumeNet, VolumeNetConfig};
+pub use network::{RenderPath, RenderedRays, VolumeNet, VolumeNetConfig};
 pub use rays::RayGrid;
 pub use sampling::{CloudIndex, Samples};
 

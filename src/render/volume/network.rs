@@ -30,6 +30,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use candle_core::{DType, Device, Tensor, Var, D};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::rays::RayGrid;
@@ -168,6 +169,20 @@ pub struct VolumeNet {
     pub config: VolumeNetConfig,
     pub side: u32,
     tensors: HashMap<String, Tensor>,
+    /// The tensors are variables (built by [`VolumeNet::trainable`]): render through
+    /// candle's ops so a loss backpropagates.
+    trainable: bool,
+}
+
+/// How [`VolumeNet::render_rays`] evaluates φ1–φ3 and compositing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RenderPath {
+    /// Fused loops over samples and neighbours in f32 (inference: f32 weights that are not
+    /// variables). The same equations in the same factorised form, without the
+    /// (neighbours × width) intermediates; φ2's later layers stay one product each.
+    Fused,
+    /// candle ops end to end, each with a backward (training, and f64).
+    Autograd,
 }
 
 impl VolumeNet {
@@ -192,7 +207,7 @@ impl VolumeNet {
                 .collect();
             tensors.insert(name, Tensor::from_vec(values, shape, &Device::Cpu)?.to_dtype(dtype)?);
         }
-        Ok(VolumeNet { config: config.clone(), side, tensors })
+        Ok(VolumeNet { config: config.clone(), side, tensors, trainable: false })
     }
 
     /// From named tensors; every tensor of [`VolumeNetConfig::tensor_shapes`] must be there
@@ -222,7 +237,7 @@ impl VolumeNet {
             }
             tensors.insert(name, t.to_dtype(dtype)?);
         }
-        Ok(VolumeNet { config: config.clone(), side, tensors })
+        Ok(VolumeNet { config: config.clone(), side, tensors, trainable: false })
     }
 
     /// A safetensors file with the names of [`VolumeNetConfig::tensor_shapes`].
@@ -245,7 +260,7 @@ impl VolumeNet {
             tensors.insert(name.clone(), v.as_tensor().clone());
             vars.push((name, v));
         }
-        Ok((VolumeNet { config: self.config.clone(), side: self.side, tensors }, vars))
+        Ok((VolumeNet { config: self.config.clone(), side: self.side, tensors, trainable: true }, vars))
     }
 
     /// Every tensor by name.
@@ -271,19 +286,49 @@ impl VolumeNet {
         Ok(Tensor::from_vec(values, shape, &Device::Cpu)?.to_dtype(self.dtype())?)
     }
 
-    /// Eq. 8–11 and compositing for every sample of every ray in one pass: each layer is one
-    /// matrix product over all samples (or all neighbours, for φ3).
+    /// The path [`VolumeNet::render_rays`] takes: fused for f32 weights that are not
+    /// variables, autograd otherwise.
+    pub fn default_path(&self) -> RenderPath {
+        if !self.trainable && self.dtype() == DType::F32 {
+            RenderPath::Fused
+        } else {
+            RenderPath::Autograd
+        }
+    }
+
+    /// Eq. 8–11 and compositing for every sample of every ray of every view in one pass.
     pub fn render_rays(&self, cloud: &FeatureCloud, samples: &Samples, rays: &RayGrid) -> Result<RenderedRays> {
-        let cfg = &self.config;
-        if cloud.width != cfg.feature {
+        self.render_rays_with(cloud, samples, rays, self.default_path())
+    }
+
+    pub fn render_rays_with(
+        &self,
+        cloud: &FeatureCloud,
+        samples: &Samples,
+        rays: &RayGrid,
+        path: RenderPath,
+    ) -> Result<RenderedRays> {
+        if cloud.width != self.config.feature {
             bail!(
                 "the feature cloud's features are {} wide, render.volume.network.feature is {}",
                 cloud.width,
-                cfg.feature
+                self.config.feature
             );
         }
-        let (s_count, nnz) = (samples.len(), samples.point.len());
-        // Points of M that some sample aggregates, projected by W_f once each.
+        match path {
+            RenderPath::Fused => {
+                if self.dtype() != DType::F32 {
+                    bail!("the fused volume renderer runs f32 weights only");
+                }
+                self.render_fused(cloud, samples, rays)
+            }
+            RenderPath::Autograd => self.render_autograd(cloud, samples, rays),
+        }
+    }
+
+    /// Points of M that some sample aggregates (each once), their features as a
+    /// (U × feature) tensor, and each neighbour's row in it.
+    fn used_points(&self, cloud: &FeatureCloud, samples: &Samples) -> Result<(Tensor, Vec<u32>)> {
         let mut compact = vec![u32::MAX; cloud.len()];
         let mut used: Vec<u32> = Vec::new();
         for &i in &samples.point {
@@ -297,13 +342,145 @@ impl VolumeNet {
             feats.extend_from_slice(cloud.feature(i as usize));
         }
         let feats = Tensor::from_vec(feats, (used.len(), cloud.width), &Device::Cpu)?.to_dtype(self.dtype())?;
+        Ok((feats, samples.point.iter().map(|&i| compact[i as usize]).collect()))
+    }
+
+    fn values(&self, name: &str) -> Result<Vec<f32>> {
+        Ok(self.tensor(name).flatten_all()?.to_vec1()?)
+    }
+
+    /// The fused inference path. Per sample: φ2's first layer from per-point projections
+    /// (W2a·W_f·f of each point, once) summed with Eq. 9's weights, and σ from φ3 per
+    /// neighbour; then φ2's later layers as products over all samples; then compositing per
+    /// ray and the output layer per ray.
+    fn render_fused(&self, cloud: &FeatureCloud, samples: &Samples, rays: &RayGrid) -> Result<RenderedRays> {
+        let cfg = &self.config;
+        let (c, h2, h3) = (cfg.width, cfg.radiance_hidden, cfg.density_hidden);
+        let s_count = samples.len();
+        let (feats, rows) = self.used_points(cloud, samples)?;
+        let w_f = self.tensor("phi1.feature.weight");
+        let w_p = self.tensor("phi1.position.weight");
+        let b_1 = self.tensor("phi1.bias").unsqueeze(1)?;
+        let first = self.tensor("phi2.layers.0.weight");
+        let w2a = first.narrow(1, 0, c)?;
+        let w_3 = self.tensor("phi3.hidden.weight");
+        // Per point: [W2a·W_f·f, W_3·W_f·f] (U × (h2 + h3)).
+        let combined = Tensor::cat(&[&w2a.matmul(w_f)?, &w_3.matmul(w_f)?], 0)?;
+        let width = h2 + h3;
+        let per_point: Vec<f32> = feats.matmul(&combined.t()?)?.flatten_all()?.to_vec1()?;
+        let flat = |t: Tensor| -> Result<Vec<f32>> { Ok(t.flatten_all()?.to_vec1()?) };
+        let geo2 = flat(w2a.matmul(w_p)?)?; // (h2 × 6)
+        let geo3 = flat(w_3.matmul(w_p)?)?; // (h3 × 6)
+        let const2 = flat(w2a.matmul(&b_1)?)?; // (h2): W2a·b_1, times Σc
+        let const3: Vec<f32> = flat(w_3.matmul(&b_1)?)?.iter().zip(self.values("phi3.hidden.bias")?).map(|(a, b)| a + b).collect();
+        let w2v = flat(first.narrow(1, c, 3)?.contiguous()?)?; // (h2 × 3)
+        let b2 = self.values("phi2.layers.0.bias")?;
+        let u3 = self.values("phi3.out.weight")?;
+        let b3o = self.values("phi3.out.bias")?[0];
+
+        let mut hidden = vec![0f32; s_count * h2];
+        let mut sigma = vec![0f32; s_count];
+        hidden.par_chunks_mut(h2).zip(sigma.par_iter_mut()).enumerate().with_min_len(256).for_each(|(s, (h, sig))| {
+            let mut gs = [0f32; 6];
+            let mut cs = 0f32;
+            let mut pre = vec![0f32; h3];
+            let mut density = 0f32;
+            for e in samples.neighbours(s) {
+                let w = samples.weight[e] as f32;
+                let g = &samples.geometry[e];
+                let row = &per_point[rows[e] as usize * width..][..width];
+                for (a, &x) in h.iter_mut().zip(&row[..h2]) {
+                    *a += w * x;
+                }
+                for a in 0..6 {
+                    gs[a] += w * g[a];
+                }
+                cs += w;
+                let mut o = b3o;
+                for k in 0..h3 {
+                    let gk = &geo3[k * 6..k * 6 + 6];
+                    let mut v = row[h2 + k] + const3[k];
+                    for a in 0..6 {
+                        v += gk[a] * g[a];
+                    }
+                    pre[k] = v.max(0.0);
+                    o += u3[k] * pre[k];
+                }
+                density += w * (o.max(0.0) + (-o.abs()).exp().ln_1p());
+            }
+            *sig = density;
+            let v = rays.unit[samples.ray_of(s)];
+            for k in 0..h2 {
+                let gk = &geo2[k * 6..k * 6 + 6];
+                let mut x = h[k] + cs * const2[k] + b2[k];
+                for a in 0..6 {
+                    x += gk[a] * gs[a];
+                }
+                for a in 0..3 {
+                    x += w2v[k * 3 + a] * v[a] as f32;
+                }
+                h[k] = x.max(0.0);
+            }
+        });
+        let mut hidden_t = Tensor::from_vec(hidden, (s_count, h2), &Device::Cpu)?;
+        for l in 1..cfg.radiance_layers {
+            hidden_t = self.linear(&hidden_t, &format!("phi2.layers.{l}"))?.relu()?;
+        }
+        let h_last = cfg.radiance_hidden;
+        let hidden: Vec<f32> = hidden_t.flatten_all()?.to_vec1()?;
+
+        // Front-to-back compositing per ray; samples are stored ray by ray, in depth order.
+        let (rays_n, slots) = (samples.rays, samples.slots);
+        let mut starts = vec![0usize; rays_n + 1];
+        for s in 0..s_count {
+            starts[samples.ray_of(s) + 1] += 1;
+        }
+        for r in 0..rays_n {
+            starts[r + 1] += starts[r];
+        }
+        let mut composited = vec![0f32; rays_n * h_last];
+        let mut opacity = vec![0f32; rays_n];
+        let mut weights = vec![0f32; rays_n * slots];
+        composited
+            .par_chunks_mut(h_last)
+            .zip(opacity.par_iter_mut())
+            .zip(weights.par_chunks_mut(slots))
+            .enumerate()
+            .for_each(|(r, ((f, acc), wr))| {
+                let mut before = 0f64;
+                for s in starts[r]..starts[r + 1] {
+                    let optical = sigma[s] as f64 * samples.delta[s];
+                    let w = ((-before).exp() * (1.0 - (-optical).exp())) as f32;
+                    before += optical;
+                    wr[samples.slot[s] as usize - r * slots] = w;
+                    *acc += w;
+                    for (a, &x) in f.iter_mut().zip(&hidden[s * h_last..(s + 1) * h_last]) {
+                        *a += w * x;
+                    }
+                }
+            });
+        let composited = Tensor::from_vec(composited, (rays_n, h_last), &Device::Cpu)?;
+        let opacity = Tensor::from_vec(opacity, (rays_n, 1), &Device::Cpu)?;
+        let w_out = self.tensor("phi2.out.weight");
+        let b_out = self.tensor("phi2.out.bias");
+        let features = composited.matmul(&w_out.t()?)?.add(&opacity.broadcast_mul(&b_out.unsqueeze(0)?)?)?;
+        let weights = Tensor::from_vec(weights, (rays_n, slots), &Device::Cpu)?;
+        Ok(RenderedRays { features, opacity, weights })
+    }
+
+    /// Every step a candle op with a backward: the training path.
+    fn render_autograd(&self, cloud: &FeatureCloud, samples: &Samples, rays: &RayGrid) -> Result<RenderedRays> {
+        let cfg = &self.config;
+        let (s_count, nnz) = (samples.len(), samples.point.len());
+        // Points of M that some sample aggregates, projected by W_f once each.
+        let (feats, neighbour_points) = self.used_points(cloud, samples)?;
+        let used_count = feats.dim(0)?;
         let w_f = self.tensor("phi1.feature.weight");
         let w_p = self.tensor("phi1.position.weight");
         let b_1 = self.tensor("phi1.bias");
         let projected = feats.matmul(&w_f.t()?)?; // (U × C)
-        let neighbour_points: Vec<u32> = samples.point.iter().map(|&i| compact[i as usize]).collect();
         let aggregate =
-            SparseRows::new(used.len(), samples.offsets.clone(), neighbour_points.clone(), samples.weight.clone());
+            SparseRows::new(used_count, samples.offsets.clone(), neighbour_points.clone(), samples.weight.clone());
 
         // Eq. 9: f′ = W_f Σc f + W_p Σc g + b_1 Σc.
         let mut sum_geometry = vec![0f64; s_count * 6];
@@ -313,7 +490,7 @@ impl VolumeNet {
                 let c = samples.weight[e];
                 sum_weight[s] += c;
                 for a in 0..6 {
-                    sum_geometry[s * 6 + a] += c * samples.geometry[e][a];
+                    sum_geometry[s * 6 + a] += c * samples.geometry[e][a] as f64;
                 }
             }
         }
@@ -338,9 +515,9 @@ impl VolumeNet {
         let point_term = projected.matmul(&w_3.t()?)?; // (U × H3)
         let geometry_matrix = w_3.matmul(w_p)?; // (H3 × 6)
         let constant = (w_3.matmul(&b_1.unsqueeze(1)?)?.squeeze(1)? + b_3)?;
-        let flat: Vec<f64> = samples.geometry.iter().flatten().copied().collect();
-        let geometry = self.data(flat, (nnz, 6))?;
-        let gather = SparseRows::gather(used.len(), neighbour_points, vec![1.0; nnz]);
+        let flat: Vec<f32> = samples.geometry.iter().flatten().copied().collect();
+        let geometry = Tensor::from_vec(flat, (nnz, 6), &Device::Cpu)?.to_dtype(self.dtype())?;
+        let gather = SparseRows::gather(used_count, neighbour_points, vec![1.0; nnz]);
         let pre = (gather.apply(&point_term)? + geometry.matmul(&geometry_matrix.t()?)?)?.broadcast_add(&constant)?;
         let logit = self.linear(&pre.relu()?, "phi3.out")?;
         let per_neighbour = softplus(&logit)?; // (NNZ × 1)

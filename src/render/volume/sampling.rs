@@ -65,7 +65,9 @@ impl<'a> CloudIndex<'a> {
     pub fn nearest_within(&self, p: &[f64; 3], k: usize, radius: f64) -> Vec<(f64, u32)> {
         let (Some(tree), Some(k)) = (&self.tree, NonZeroUsize::new(k)) else { return Vec::new() };
         let q = [p[0] as f32, p[1] as f32, p[2] as f32];
-        let found = tree.query(&q).nearest_n::<SquaredEuclidean<f32>>(k).unsorted().execute();
+        // The radius bound (with a margin for f32) prunes the tree; the exact test is below.
+        let bound = ((radius * (1.0 + 1e-5) + 1e-5).powi(2)) as f32;
+        let found = tree.query(&q).nearest_n::<SquaredEuclidean<f32>>(k).within(bound).unsorted().execute();
         let mut out: Vec<(f64, u32)> = found
             .iter()
             .map(|r| (self.distance(r.item as usize, p), r.item as u32))
@@ -156,8 +158,9 @@ pub struct Samples {
     pub point: Vec<u32>,
     /// c_k = s_k·w_k/Σw (Eq. 9, and Eq. 11 with γ_k = s_k).
     pub weight: Vec<f64>,
-    /// φ1's geometric code of each neighbour: [Δx, Δy, Δz (camera frame), sin, cos, s].
-    pub geometry: Vec<[f64; 6]>,
+    /// φ1's geometric code of each neighbour: [Δx, Δy, Δz (camera frame), sin, cos, s],
+    /// computed in f64 and stored as f32.
+    pub geometry: Vec<[f32; 6]>,
     /// Samples the search looked at (rays × samples per ray).
     pub searched: usize,
     /// Samples the query ran at.
@@ -182,12 +185,56 @@ impl Samples {
     }
 }
 
-/// One sample of one ray before flattening.
-struct RaySample {
-    position: u32,
-    depth: f64,
-    delta: f64,
-    neighbours: Vec<(f64, u32)>,
+/// The samples of one ray, flattened as in [`Samples`] (offsets relative to the ray).
+#[derive(Default)]
+struct RayPart {
+    slot: Vec<u32>,
+    depth: Vec<f64>,
+    delta: Vec<f64>,
+    counts: Vec<u32>,
+    point: Vec<u32>,
+    weight: Vec<f64>,
+    geometry: Vec<[f32; 6]>,
+    queried: usize,
+}
+
+impl RayPart {
+    /// Appends a sample at `position` along ray `r` with its neighbours: Eq. 9's weights and
+    /// φ1's geometric codes.
+    #[allow(clippy::too_many_arguments)]
+    fn push(
+        &mut self,
+        index: &CloudIndex,
+        rays: &RayGrid,
+        r: usize,
+        slot: u32,
+        depth: f64,
+        delta: f64,
+        neighbours: &[(f64, u32)],
+    ) {
+        let cloud = index.cloud;
+        let rot = rays.world_to_camera[rays.view_of(r)];
+        let yaw = rays.yaw[r];
+        let p = rays.point(r, depth);
+        self.slot.push(slot);
+        self.depth.push(depth);
+        self.delta.push(delta);
+        self.counts.push(neighbours.len() as u32);
+        let total: f64 = neighbours.iter().map(|&(d, _)| 1.0 / d.max(MIN_DISTANCE)).sum();
+        for &(d, i) in neighbours {
+            let i = i as usize;
+            let h = cloud.xyz[i];
+            let delta = [h[0] as f64 - p[0], h[1] as f64 - p[1], h[2] as f64 - p[2]];
+            let cam = [0, 1, 2].map(|a| rot[a][0] * delta[0] + rot[a][1] * delta[1] + rot[a][2] * delta[2]);
+            let rel = cloud.theta[i] as f64 - yaw;
+            let scale = cloud.scale[i] as f64;
+            self.point.push(i as u32);
+            self.weight.push(scale / d.max(MIN_DISTANCE) / total);
+            self.geometry.push(
+                [cam[0], cam[1], cam[2], rel.sin(), rel.cos(), scale].map(|v| v as f32),
+            );
+        }
+    }
 }
 
 /// HNR's density proxy of a sample from its neighbour distances: 1/Σ_K d, a missing
@@ -257,12 +304,16 @@ pub fn sample_rays(index: &CloudIndex, rays: &RayGrid, settings: &VolumeSettings
             Cell::Boundary => index.nearest_distance(p) <= settings.search_radius,
         }
     };
-    let per_ray: Vec<(Vec<RaySample>, usize)> = (0..rays.len())
+    let slots = match settings.sampling {
+        Sampling::Hnr => settings.hnr_samples_per_ray,
+        _ => depths.len(),
+    };
+    let parts: Vec<RayPart> = (0..rays.len())
         .into_par_iter()
-        .with_min_len(8)
+        .with_min_len(4)
         .map(|r| {
-            let mut out = Vec::new();
-            let mut queried = 0;
+            let mut part = RayPart::default();
+            let base = (r * slots) as u32;
             match settings.sampling {
                 Sampling::SearchThenQuery | Sampling::Dense => {
                     for (j, &t) in depths.iter().enumerate() {
@@ -270,9 +321,9 @@ pub fn sample_rays(index: &CloudIndex, rays: &RayGrid, settings: &VolumeSettings
                         if !occupied(&p) {
                             continue;
                         }
-                        queried += 1;
+                        part.queried += 1;
                         let neighbours = index.nearest_within(&p, k, radius);
-                        out.push(RaySample { position: j as u32, depth: t, delta: spacing, neighbours });
+                        part.push(index, rays, r, base + j as u32, t, spacing, &neighbours);
                     }
                 }
                 Sampling::Hnr => {
@@ -280,7 +331,7 @@ pub fn sample_rays(index: &CloudIndex, rays: &RayGrid, settings: &VolumeSettings
                     for &t in &depths {
                         let p = rays.point(r, t);
                         found.push(if occupied(&p) {
-                            queried += 1;
+                            part.queried += 1;
                             index.nearest_within(&p, k, radius)
                         } else {
                             Vec::new()
@@ -296,50 +347,37 @@ pub fn sample_rays(index: &CloudIndex, rays: &RayGrid, settings: &VolumeSettings
                             Some(&next) => depths[next] - depths[j],
                             None => HNR_LAST_DELTA,
                         };
-                        out.push(RaySample {
-                            position: i as u32,
-                            depth: depths[j],
-                            delta,
-                            neighbours: found[j].clone(),
-                        });
+                        part.push(index, rays, r, base + i as u32, depths[j], delta, &found[j]);
                     }
                 }
             }
-            (out, queried)
+            part
         })
         .collect();
 
-    let slots = match settings.sampling {
-        Sampling::Hnr => settings.hnr_samples_per_ray,
-        _ => depths.len(),
-    };
     let mut s = Samples { rays: rays.len(), slots, searched: rays.len() * depths.len(), ..Samples::default() };
+    let (n, nnz): (usize, usize) = parts.iter().fold((0, 0), |a, p| (a.0 + p.slot.len(), a.1 + p.point.len()));
+    s.slot.reserve(n);
+    s.depth.reserve(n);
+    s.delta.reserve(n);
+    s.offsets.reserve(n + 1);
+    s.point.reserve(nnz);
+    s.weight.reserve(nnz);
+    s.geometry.reserve(nnz);
     s.offsets.push(0);
-    let cloud = index.cloud;
-    for (r, (samples, queried)) in per_ray.into_iter().enumerate() {
-        s.queried += queried;
-        let rot = rays.world_to_camera[rays.view_of(r)];
-        let yaw = rays.yaw[r];
-        for rs in samples {
-            let p = rays.point(r, rs.depth);
-            s.slot.push((r * slots) as u32 + rs.position);
-            s.depth.push(rs.depth);
-            s.delta.push(rs.delta);
-            let inv: Vec<f64> = rs.neighbours.iter().map(|&(d, _)| 1.0 / d.max(MIN_DISTANCE)).collect();
-            let total: f64 = inv.iter().sum();
-            for (&(_, i), w) in rs.neighbours.iter().zip(&inv) {
-                let i = i as usize;
-                let h = cloud.xyz[i];
-                let delta = [h[0] as f64 - p[0], h[1] as f64 - p[1], h[2] as f64 - p[2]];
-                let cam = [0, 1, 2].map(|a| rot[a][0] * delta[0] + rot[a][1] * delta[1] + rot[a][2] * delta[2]);
-                let rel = cloud.theta[i] as f64 - yaw;
-                let scale = cloud.scale[i] as f64;
-                s.point.push(i as u32);
-                s.weight.push(scale * w / total);
-                s.geometry.push([cam[0], cam[1], cam[2], rel.sin(), rel.cos(), scale]);
-            }
-            s.offsets.push(s.point.len() as u32);
+    for part in parts {
+        s.queried += part.queried;
+        s.slot.extend(part.slot);
+        s.depth.extend(part.depth);
+        s.delta.extend(part.delta);
+        let mut at = *s.offsets.last().expect("starts with 0");
+        for c in part.counts {
+            at += c;
+            s.offsets.push(at);
         }
+        s.point.extend(part.point);
+        s.weight.extend(part.weight);
+        s.geometry.extend(part.geometry);
     }
     s
 }
