@@ -2,8 +2,8 @@
 
 use unitedvln::pipeline::PipelineConfig;
 use unitedvln::sim::episode::step_headings;
-use unitedvln::stages::project::simulated_step_points;
 use unitedvln::sim::House;
+use unitedvln::stages::project::simulated_step_points;
 use unitedvln::world::simulator::{plan_scene, scene_house};
 
 /// A step: camera centre, new points, their colours.
@@ -36,8 +36,7 @@ fn along(pts: &[[f64; 3]], n: usize) -> Vec<[f64; 3]> {
 pub fn episode(cfg: &mut PipelineConfig, n: usize) -> (String, Vec<Step>) {
     let rig = cfg.rig();
     let (what, house, poses) = episode_poses(cfg, n);
-    let steps =
-        poses.iter().map(|&(p, h)| simulated_step_points(&house.scene, &rig, p, h)).collect();
+    let steps = poses.iter().map(|&(p, h)| simulated_step_points(&house.scene, &rig, p, h)).collect();
     (what, steps)
 }
 

@@ -372,7 +372,8 @@ impl VolumeNet {
         let geo2 = flat(w2a.matmul(w_p)?)?; // (h2 × 6)
         let geo3 = flat(w_3.matmul(w_p)?)?; // (h3 × 6)
         let const2 = flat(w2a.matmul(&b_1)?)?; // (h2): W2a·b_1, times Σc
-        let const3: Vec<f32> = flat(w_3.matmul(&b_1)?)?.iter().zip(self.values("phi3.hidden.bias")?).map(|(a, b)| a + b).collect();
+        let const3: Vec<f32> =
+            flat(w_3.matmul(&b_1)?)?.iter().zip(self.values("phi3.hidden.bias")?).map(|(a, b)| a + b).collect();
         let w2v = flat(first.narrow(1, c, 3)?.contiguous()?)?; // (h2 × 3)
         let b2 = self.values("phi2.layers.0.bias")?;
         let u3 = self.values("phi3.out.weight")?;
@@ -380,48 +381,52 @@ impl VolumeNet {
 
         let mut hidden = vec![0f32; s_count * h2];
         let mut sigma = vec![0f32; s_count];
-        hidden.par_chunks_mut(h2).zip(sigma.par_iter_mut()).enumerate().with_min_len(256).for_each(|(s, (h, sig))| {
-            let mut gs = [0f32; 6];
-            let mut cs = 0f32;
-            let mut pre = vec![0f32; h3];
-            let mut density = 0f32;
-            for e in samples.neighbours(s) {
-                let w = samples.weight[e] as f32;
-                let g = &samples.geometry[e];
-                let row = &per_point[rows[e] as usize * width..][..width];
-                for (a, &x) in h.iter_mut().zip(&row[..h2]) {
-                    *a += w * x;
-                }
-                for a in 0..6 {
-                    gs[a] += w * g[a];
-                }
-                cs += w;
-                let mut o = b3o;
-                for k in 0..h3 {
-                    let gk = &geo3[k * 6..k * 6 + 6];
-                    let mut v = row[h2 + k] + const3[k];
-                    for a in 0..6 {
-                        v += gk[a] * g[a];
+        // (6 × h3), so the per-neighbour product runs along h3 (vectorised).
+        let geo3t: Vec<f32> = (0..6).flat_map(|a| (0..h3).map(move |k| (a, k))).map(|(a, k)| geo3[k * 6 + a]).collect();
+        hidden.par_chunks_mut(h2).zip(sigma.par_iter_mut()).enumerate().with_min_len(256).for_each_init(
+            || vec![0f32; h3],
+            |pre, (s, (h, sig))| {
+                let mut gs = [0f32; 6];
+                let mut cs = 0f32;
+                let mut density = 0f32;
+                for e in samples.neighbours(s) {
+                    let w = samples.weight[e] as f32;
+                    let g = &samples.geometry[e];
+                    let row = &per_point[rows[e] as usize * width..][..width];
+                    for (a, &x) in h.iter_mut().zip(&row[..h2]) {
+                        *a += w * x;
                     }
-                    pre[k] = v.max(0.0);
-                    o += u3[k] * pre[k];
+                    for a in 0..6 {
+                        gs[a] += w * g[a];
+                    }
+                    cs += w;
+                    for ((p, &x), &k) in pre.iter_mut().zip(&row[h2..]).zip(&const3) {
+                        *p = x + k;
+                    }
+                    for a in 0..6 {
+                        let ga = g[a];
+                        for (p, &m) in pre.iter_mut().zip(&geo3t[a * h3..(a + 1) * h3]) {
+                            *p += ga * m;
+                        }
+                    }
+                    let o = b3o + pre.iter().zip(&u3).map(|(p, u)| p.max(0.0) * u).sum::<f32>();
+                    density += w * (o.max(0.0) + (-o.abs()).exp().ln_1p());
                 }
-                density += w * (o.max(0.0) + (-o.abs()).exp().ln_1p());
-            }
-            *sig = density;
-            let v = rays.unit[samples.ray_of(s)];
-            for k in 0..h2 {
-                let gk = &geo2[k * 6..k * 6 + 6];
-                let mut x = h[k] + cs * const2[k] + b2[k];
-                for a in 0..6 {
-                    x += gk[a] * gs[a];
+                *sig = density;
+                let v = rays.unit[samples.ray_of(s)];
+                for k in 0..h2 {
+                    let gk = &geo2[k * 6..k * 6 + 6];
+                    let mut x = h[k] + cs * const2[k] + b2[k];
+                    for a in 0..6 {
+                        x += gk[a] * gs[a];
+                    }
+                    for a in 0..3 {
+                        x += w2v[k * 3 + a] * v[a] as f32;
+                    }
+                    h[k] = x.max(0.0);
                 }
-                for a in 0..3 {
-                    x += w2v[k * 3 + a] * v[a] as f32;
-                }
-                h[k] = x.max(0.0);
-            }
-        });
+            },
+        );
         let mut hidden_t = Tensor::from_vec(hidden, (s_count, h2), &Device::Cpu)?;
         for l in 1..cfg.radiance_layers {
             hidden_t = self.linear(&hidden_t, &format!("phi2.layers.{l}"))?.relu()?;

@@ -17,6 +17,8 @@ pub struct RayGrid {
     pub direction: Vec<[f64; 3]>,
     /// Unit world direction of each ray (φ2's view direction).
     pub unit: Vec<[f64; 3]>,
+    /// World length of `direction`: metres per metre of planar depth.
+    pub length: Vec<f64>,
     /// World yaw of each ray (Habitat heading), the angle feature directions θ are taken
     /// relative to.
     pub yaw: Vec<f64>,
@@ -34,6 +36,7 @@ impl RayGrid {
             world_to_camera: Vec::new(),
             direction: Vec::new(),
             unit: Vec::new(),
+            length: Vec::new(),
             yaw: Vec::new(),
         };
         for (pose, intr) in cameras {
@@ -50,6 +53,7 @@ impl RayGrid {
                     let n = d.norm();
                     g.direction.push([d.x, d.y, d.z]);
                     g.unit.push([d.x / n, d.y / n, d.z / n]);
+                    g.length.push(n);
                     g.yaw.push(heading_of(d.x, d.z));
                 }
             }

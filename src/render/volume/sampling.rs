@@ -1,12 +1,12 @@
 //! The discrete half of the renderer: which samples of each ray are rendered and which
 //! points of M each one aggregates (supp. A.3).
 //!
-//! - *Search*: a sample with no point of M within R̂ is skipped. An occupancy grid of
-//!   cubes (edge R̂/4) answers most samples at once: a cube whose centre is within
-//!   R̂ − half-diagonal of a point is wholly occupied, one farther than R̂ + half-diagonal
-//!   is wholly empty; only samples in the cubes between ask the KD-tree for their nearest
-//!   point. The answer is the exact one (the cubes only skip the question), so skipped
-//!   samples are exactly those with no neighbour.
+//! - *Search*: a sample with no point of M within R̂ is skipped. Each ray is marched with
+//!   the KD-tree's nearest-point distance d as the bound: a sample at distance d > R̂
+//!   proves every sample within d − R̂ further along the ray empty too (triangle
+//!   inequality), so whole stretches of empty space cost one query. The answer is the exact
+//!   one (the bound only skips questions), so skipped samples are exactly those with no
+//!   neighbour within R̂.
 //! - *Query*: the K nearest points within R (kiddo), ordered by (distance, index).
 //! - Each neighbour k of a sample p gets Eq. 9's weight c_k = s_k·w_k/Σw, w_k =
 //!   1/‖h_k − p‖, and the geometric code φ1 reads: (h_k − p in the view's camera frame,
@@ -35,6 +35,8 @@ pub const HNR_LAST_DELTA: f64 = 1e10;
 pub struct CloudIndex<'a> {
     pub cloud: &'a FeatureCloud,
     tree: Option<ImmutableKdTree<f32, 3>>,
+    /// (sin θ, cos θ) of each point, so θ − ψ per neighbour is two products.
+    direction: Vec<(f64, f64)>,
 }
 
 impl<'a> CloudIndex<'a> {
@@ -44,7 +46,8 @@ impl<'a> CloudIndex<'a> {
         } else {
             Some(ImmutableKdTree::new_from_slice(&cloud.xyz).expect("feature-cloud positions are checked finite"))
         };
-        CloudIndex { cloud, tree }
+        let direction = cloud.theta.iter().map(|&t| (t as f64).sin_cos()).collect();
+        CloudIndex { cloud, tree, direction }
     }
 
     fn distance(&self, i: usize, p: &[f64; 3]) -> f64 {
@@ -75,68 +78,6 @@ impl<'a> CloudIndex<'a> {
             .collect();
         out.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
         out
-    }
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Cell {
-    Occupied,
-    Empty,
-    /// Some of the cube is within R̂ of a point, some may not be: ask per sample.
-    Boundary,
-}
-
-/// The search's occupancy cubes over the cells the rays pass through.
-struct Occupancy {
-    edge: f64,
-    cells: crate::stq::CellMap<(i32, i32, i32), Cell>,
-}
-
-impl Occupancy {
-    fn key(&self, p: &[f64; 3]) -> (i32, i32, i32) {
-        let e = self.edge;
-        ((p[0] / e).floor() as i32, (p[1] / e).floor() as i32, (p[2] / e).floor() as i32)
-    }
-
-    fn build(index: &CloudIndex, rays: &RayGrid, depths: &[f64], radius: f64) -> Occupancy {
-        let mut occ = Occupancy { edge: radius / 4.0, cells: Default::default() };
-        // The distinct cells along each ray (consecutive samples mostly share one).
-        let mut keys: Vec<(i32, i32, i32)> = (0..rays.len())
-            .into_par_iter()
-            .flat_map_iter(|r| {
-                let mut out: Vec<(i32, i32, i32)> = Vec::new();
-                for &t in depths {
-                    let k = occ.key(&rays.point(r, t));
-                    if out.last() != Some(&k) {
-                        out.push(k);
-                    }
-                }
-                out
-            })
-            .collect();
-        keys.par_sort_unstable();
-        keys.dedup();
-        let half_diagonal = occ.edge * 3f64.sqrt() / 2.0;
-        // Margin for the f32 KD-tree picking a nearest point that is not the f64 nearest.
-        let margin = 1e-4;
-        let classes: Vec<Cell> = keys
-            .par_iter()
-            .with_min_len(256)
-            .map(|&(i, j, k)| {
-                let e = occ.edge;
-                let c = [(i as f64 + 0.5) * e, (j as f64 + 0.5) * e, (k as f64 + 0.5) * e];
-                let d = index.nearest_distance(&c);
-                if d + half_diagonal <= radius {
-                    Cell::Occupied
-                } else if d - half_diagonal - margin > radius {
-                    Cell::Empty
-                } else {
-                    Cell::Boundary
-                }
-            })
-            .collect();
-        occ.cells = keys.into_iter().zip(classes).collect();
-        occ
     }
 }
 
@@ -214,7 +155,7 @@ impl RayPart {
     ) {
         let cloud = index.cloud;
         let rot = rays.world_to_camera[rays.view_of(r)];
-        let yaw = rays.yaw[r];
+        let (sin_yaw, cos_yaw) = rays.yaw[r].sin_cos();
         let p = rays.point(r, depth);
         self.slot.push(slot);
         self.depth.push(depth);
@@ -226,13 +167,13 @@ impl RayPart {
             let h = cloud.xyz[i];
             let delta = [h[0] as f64 - p[0], h[1] as f64 - p[1], h[2] as f64 - p[2]];
             let cam = [0, 1, 2].map(|a| rot[a][0] * delta[0] + rot[a][1] * delta[1] + rot[a][2] * delta[2]);
-            let rel = cloud.theta[i] as f64 - yaw;
+            // sin and cos of θ − ψ.
+            let (st, ct) = index.direction[i];
+            let (sin_rel, cos_rel) = (st * cos_yaw - ct * sin_yaw, ct * cos_yaw + st * sin_yaw);
             let scale = cloud.scale[i] as f64;
             self.point.push(i as u32);
             self.weight.push(scale / d.max(MIN_DISTANCE) / total);
-            self.geometry.push(
-                [cam[0], cam[1], cam[2], rel.sin(), rel.cos(), scale].map(|v| v as f32),
-            );
+            self.geometry.push([cam[0], cam[1], cam[2], sin_rel, cos_rel, scale].map(|v| v as f32));
         }
     }
 }
@@ -290,19 +231,23 @@ pub fn sample_rays(index: &CloudIndex, rays: &RayGrid, settings: &VolumeSettings
     let depths = sample_depths(settings.near, settings.far, settings.samples);
     let spacing = if depths.len() > 1 { depths[1] - depths[0] } else { settings.far - settings.near };
     let (k, radius) = (settings.neighbours, settings.query_radius);
-    let search = match settings.sampling {
-        Sampling::Dense => None,
-        Sampling::SearchThenQuery | Sampling::Hnr => {
-            Some(Occupancy::build(index, rays, &depths, settings.search_radius))
+    let search = settings.sampling != Sampling::Dense;
+    // A neighbour within R proves a point within R̂ when R ≤ R̂.
+    let query_settles = settings.query_radius <= settings.search_radius;
+    // The next sample of ray `r` after sample `j` that can have a point within R̂, or
+    // `None` when `j` itself can (then it is queried).
+    let skip_to = |r: usize, j: usize, p: &[f64; 3]| -> Option<usize> {
+        if !search {
+            return None;
         }
-    };
-    let occupied = |p: &[f64; 3]| -> bool {
-        let Some(occ) = &search else { return true };
-        match occ.cells.get(&occ.key(p)).copied().unwrap_or(Cell::Boundary) {
-            Cell::Occupied => true,
-            Cell::Empty => false,
-            Cell::Boundary => index.nearest_distance(p) <= settings.search_radius,
+        let d = index.nearest_distance(p);
+        if d <= settings.search_radius {
+            return None;
         }
+        // Samples closer than d − R̂ along the ray are empty too; the margin covers the f32
+        // tree returning a point a rounding error farther than the nearest.
+        let free = (d - settings.search_radius - 1e-4) / rays.length[r];
+        Some(j + ((free / spacing).ceil() as usize).max(1))
     };
     let slots = match settings.sampling {
         Sampling::Hnr => settings.hnr_samples_per_ray,
@@ -316,26 +261,45 @@ pub fn sample_rays(index: &CloudIndex, rays: &RayGrid, settings: &VolumeSettings
             let base = (r * slots) as u32;
             match settings.sampling {
                 Sampling::SearchThenQuery | Sampling::Dense => {
-                    for (j, &t) in depths.iter().enumerate() {
+                    let mut j = 0;
+                    let mut prev_occupied = false;
+                    while j < depths.len() {
+                        let t = depths[j];
                         let p = rays.point(r, t);
-                        if !occupied(&p) {
-                            continue;
+                        // Past an occupied sample the next is likely occupied: query first,
+                        // a neighbour within R ≤ R̂ settles the search.
+                        let mut neighbours = Vec::new();
+                        if search && query_settles && prev_occupied {
+                            neighbours = index.nearest_within(&p, k, radius);
                         }
+                        if neighbours.is_empty() {
+                            if let Some(next) = skip_to(r, j, &p) {
+                                j = next;
+                                prev_occupied = false;
+                                continue;
+                            }
+                            if !(search && query_settles && prev_occupied) {
+                                neighbours = index.nearest_within(&p, k, radius);
+                            }
+                        }
+                        prev_occupied = true;
                         part.queried += 1;
-                        let neighbours = index.nearest_within(&p, k, radius);
                         part.push(index, rays, r, base + j as u32, t, spacing, &neighbours);
+                        j += 1;
                     }
                 }
                 Sampling::Hnr => {
-                    let mut found: Vec<Vec<(f64, u32)>> = Vec::with_capacity(depths.len());
-                    for &t in &depths {
-                        let p = rays.point(r, t);
-                        found.push(if occupied(&p) {
-                            part.queried += 1;
-                            index.nearest_within(&p, k, radius)
-                        } else {
-                            Vec::new()
-                        });
+                    let mut found: Vec<Vec<(f64, u32)>> = vec![Vec::new(); depths.len()];
+                    let mut j = 0;
+                    while j < depths.len() {
+                        let p = rays.point(r, depths[j]);
+                        if let Some(next) = skip_to(r, j, &p) {
+                            j = next;
+                            continue;
+                        }
+                        part.queried += 1;
+                        found[j] = index.nearest_within(&p, k, radius);
+                        j += 1;
                     }
                     let density: Vec<f64> = found
                         .iter()
