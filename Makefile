@@ -21,6 +21,7 @@ bench:
 	$(CARGO) bench --locked --bench clip
 	$(CARGO) bench --locked --bench stq
 	$(CARGO) bench --locked --bench storage
+	$(CARGO) bench --locked --bench volume
 
 clean:
 	rm -rf out
