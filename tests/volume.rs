@@ -561,3 +561,56 @@ fn the_fused_inference_path_equals_the_autograd_path() {
         assert_eq!(trainable.default_path(), RenderPath::Autograd, "variables render through candle's ops");
     }
 }
+
+/// Writes a `feature_cloud` part with the given rows (episode, step, x, scale).
+fn write_feature_cloud(path: &std::path::Path, rows: &[(&str, u32, f32, f32)]) {
+    use arrow::array::{ArrayRef, Float32Array, RecordBatch, StringArray, UInt32Array};
+    use std::sync::Arc;
+    let spec = unitedvln::dataset::spec("feature_cloud").unwrap();
+    let mut w = unitedvln::dataset::PartWriter::create_sized(path, spec, &[("feature", 3)], 1024).unwrap();
+    let n = rows.len();
+    let f = |v: Vec<f32>| -> ArrayRef { Arc::new(Float32Array::from(v)) };
+    let u = |v: Vec<u32>| -> ArrayRef { Arc::new(UInt32Array::from(v)) };
+    let features: Vec<f32> = (0..n * 3).map(|i| i as f32 * 0.5).collect();
+    let feature = unitedvln::dataset::arrays::fixed_size_list(
+        w.schema().field_with_name("feature").unwrap().data_type(),
+        f(features),
+    )
+    .unwrap();
+    let columns: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.0))),
+        u(rows.iter().map(|r| r.1).collect()),
+        u(vec![0; n]),
+        u(vec![0; n]),
+        u((0..n as u32).collect()),
+        f(rows.iter().map(|r| r.2).collect()),
+        f(vec![1.0; n]),
+        f(vec![-2.0; n]),
+        f(vec![2.0; n]),
+        f(vec![0.5; n]),
+        f(rows.iter().map(|r| r.3).collect()),
+        feature,
+    ];
+    w.write(&RecordBatch::try_new(w.schema(), columns).unwrap()).unwrap();
+    w.finish().unwrap();
+}
+
+#[test]
+fn the_feature_cloud_of_a_step_is_the_episodes_rows_up_to_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let part = dir.path().join("part-00000-of-00001.parquet");
+    write_feature_cloud(&part, &[("a", 0, 0.0, 0.1), ("a", 1, 1.0, 0.1), ("b", 0, 2.0, 0.1), ("a", 2, 3.0, 0.1)]);
+    let m = FeatureCloud::read_episode(&part, "a", 1).unwrap();
+    assert_eq!(m.len(), 2);
+    assert_eq!(m.width, 3);
+    assert_eq!(m.xyz, vec![[0.0, 1.0, -2.0], [1.0, 1.0, -2.0]]);
+    assert_eq!(m.feature(1), &[1.5, 2.0, 2.5], "row 1's feature");
+    assert_eq!((m.theta[0], m.scale[0]), (0.5, 0.1));
+    let err = FeatureCloud::read_episode(&part, "c", 5).err().unwrap().to_string();
+    assert!(err.contains("no feature-cloud rows of episode c"), "{err}");
+    // A bad row is refused with the file and the row.
+    let bad = dir.path().join("bad.parquet");
+    write_feature_cloud(&bad, &[("a", 0, 0.0, 0.1), ("a", 0, 1.0, 0.0)]);
+    let err = FeatureCloud::read_episode(&bad, "a", 0).err().unwrap().to_string();
+    assert!(err.contains("bad.parquet: row 1: scale 0 is not a positive number"), "{err}");
+}
