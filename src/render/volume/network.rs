@@ -427,12 +427,21 @@ impl VolumeNet {
                 }
             },
         );
-        let mut hidden_t = Tensor::from_vec(hidden, (s_count, h2), &Device::Cpu)?;
+        // φ2's later layers: one product over all samples each, bias and ReLU in place (a
+        // broadcast add and a ReLU as candle ops would be two more passes over S × h2).
+        let mut hidden = hidden;
         for l in 1..cfg.radiance_layers {
-            hidden_t = self.linear(&hidden_t, &format!("phi2.layers.{l}"))?.relu()?;
+            let w = self.tensor(&format!("phi2.layers.{l}.weight"));
+            let b = self.values(&format!("phi2.layers.{l}.bias"))?;
+            let x = Tensor::from_vec(hidden, (s_count, h2), &Device::Cpu)?;
+            hidden = x.matmul(&w.t()?)?.flatten_all()?.to_vec1()?;
+            hidden.par_chunks_mut(h2).with_min_len(1024).for_each(|row| {
+                for (a, &bias) in row.iter_mut().zip(&b) {
+                    *a = (*a + bias).max(0.0);
+                }
+            });
         }
         let h_last = cfg.radiance_hidden;
-        let hidden: Vec<f32> = hidden_t.flatten_all()?.to_vec1()?;
 
         // Front-to-back compositing per ray; samples are stored ray by ray, in depth order.
         let (rays_n, slots) = (samples.rays, samples.slots);
