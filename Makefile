@@ -22,6 +22,7 @@ bench:
 	$(CARGO) bench --locked --bench stq
 	$(CARGO) bench --locked --bench storage
 	$(CARGO) bench --locked --bench splat_backward
+	$(CARGO) bench --locked --bench volume
 
 clean:
 	rm -rf out
