@@ -551,3 +551,60 @@ scale_max = 0.3
     assert!(first < 25.0, "the start should be far from the target ({first:.1} dB)");
     assert!(reached > 30.0, "reached only {reached:.1} dB in {steps} steps");
 }
+
+// ---------------------------------------------------------------------------------------
+// `gaussians.initialiser = "learned"`: render regresses rotation, scale and opacity.
+
+fn tiny_render_pipeline(dir: &std::path::Path, name: &str, gaussians: &str) -> std::path::PathBuf {
+    let toml = common::TINY.replace(
+        r#"stages = ["episodes", "simulate", "project", "encode", "stq", "gaussians", "render", "quality", "targets"]"#,
+        r#"stages = ["episodes", "simulate", "project", "stq", "gaussians", "render", "quality"]"#,
+    ) + gaussians;
+    common::write_pipeline(dir, name, &toml)
+}
+
+#[test]
+fn render_regresses_learned_gaussians_and_the_gaussians_dataset_stays_analytic() {
+    let dir = tempfile::tempdir().unwrap();
+    let analytic = tiny_render_pipeline(dir.path(), "a.toml", "");
+    let learned = tiny_render_pipeline(
+        dir.path(),
+        "l.toml",
+        "\n[gaussians]\ninitialiser = \"learned\"\nweights = \"random:5\"\n",
+    );
+    let (ra, rl) = (dir.path().join("a"), dir.path().join("l"));
+    common::ok(&common::unitedvln(&["run", analytic.to_str().unwrap(), "--out", ra.to_str().unwrap()]));
+    common::ok(&common::unitedvln(&["run", learned.to_str().unwrap(), "--out", rl.to_str().unwrap()]));
+    let part =
+        |root: &std::path::Path, ds: &str| std::fs::read(root.join(ds).join("part-00000-of-00001.parquet")).unwrap();
+    // Stored Gaussians do not depend on the initialiser: their bytes grow with the new
+    // primitives, not with learned values that change at every step.
+    assert_eq!(part(&ra, "gaussians"), part(&rl, "gaussians"));
+    assert_ne!(part(&ra, "renders"), part(&rl, "renders"));
+    let manifest = std::fs::read_to_string(rl.join("renders/_manifest.json")).unwrap();
+    assert!(manifest.contains("learned_gaussians") && manifest.contains("random_seed"), "{manifest}");
+    assert!(!std::fs::read_to_string(ra.join("renders/_manifest.json")).unwrap().contains("learned_gaussians"));
+    assert!(rl.join("quality/_manifest.json").exists(), "quality scores the learned renders");
+}
+
+#[test]
+fn learned_gaussians_without_usable_weights_stop_the_run_before_anything_is_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("nowhere/model.safetensors");
+    let p = tiny_render_pipeline(
+        dir.path(),
+        "m.toml",
+        &format!("\n[gaussians]\ninitialiser = \"learned\"\nweights = \"{}\"\n", missing.display()),
+    );
+    let root = dir.path().join("m");
+    let out = common::unitedvln(&["run", p.to_str().unwrap(), "--out", root.to_str().unwrap()]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("nowhere/model.safetensors"), "{err}");
+    assert!(!root.join("episodes").exists(), "nothing is written");
+
+    let p = tiny_render_pipeline(dir.path(), "n.toml", "\n[gaussians]\ninitialiser = \"learned\"\n");
+    let out = common::unitedvln(&["run", p.to_str().unwrap(), "--out", root.to_str().unwrap()]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("gaussians.weights is not set"));
+}

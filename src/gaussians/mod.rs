@@ -29,7 +29,82 @@ pub trait GaussianInitialiser: Sync {
     fn initialise(&self, points: &[[f32; 3]], colours: &[[u8; 3]]) -> GaussianParams;
 }
 
-/// Settings of the analytic initialiser (`[gaussians]` in the pipeline TOML).
+/// Which initialiser sets the rotation, scale and opacity of the rendered Gaussians.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum InitialiserKind {
+    #[default]
+    Analytic,
+    /// The trained Pcd U-Net and heads (`gaussians.weights`), regressed by `render` for each
+    /// step's P′_t: the `gaussians` dataset keeps the analytic values (stored once per
+    /// interval), because learned values change at every step for every primitive and
+    /// storing them would grow with the square of the episode length.
+    Learned,
+}
+
+/// `[gaussians]` in the pipeline TOML.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GaussiansConfig {
+    pub initialiser: InitialiserKind,
+    /// Learned: a weights file written by `unitedvln pretrain` (model.safetensors) or
+    /// `random:SEED` (smoke runs).
+    pub weights: String,
+    /// The analytic initialiser's settings.
+    pub neighbours: usize,
+    pub scale_min: f32,
+    pub scale_max: f32,
+    pub opacity: f32,
+}
+
+impl Default for GaussiansConfig {
+    fn default() -> Self {
+        let a = AnalyticInitialiser::default();
+        GaussiansConfig {
+            initialiser: InitialiserKind::Analytic,
+            weights: String::new(),
+            neighbours: a.neighbours,
+            scale_min: a.scale_min,
+            scale_max: a.scale_max,
+            opacity: a.opacity,
+        }
+    }
+}
+
+impl GaussiansConfig {
+    /// The analytic initialiser (what the `gaussians` stage always runs).
+    pub fn analytic(&self) -> AnalyticInitialiser {
+        AnalyticInitialiser {
+            neighbours: self.neighbours,
+            scale_min: self.scale_min,
+            scale_max: self.scale_max,
+            opacity: self.opacity,
+        }
+    }
+
+    /// The learned weights `render` regresses with, when the initialiser is learned.
+    pub fn learned_weights(&self) -> anyhow::Result<Option<learned::ModelWeights>> {
+        match self.initialiser {
+            InitialiserKind::Analytic => Ok(None),
+            InitialiserKind::Learned if self.weights.is_empty() => anyhow::bail!(
+                "gaussians.initialiser is learned but gaussians.weights is not set: name a weights file from \
+                 `unitedvln pretrain` (ROOT/pretrain/model.safetensors) or random:SEED"
+            ),
+            InitialiserKind::Learned => Ok(Some(learned::ModelWeights::parse(&self.weights)?)),
+        }
+    }
+}
+
+impl GaussianInitialiser for GaussiansConfig {
+    fn describe(&self) -> String {
+        self.analytic().describe()
+    }
+    fn initialise(&self, points: &[[f32; 3]], colours: &[[u8; 3]]) -> GaussianParams {
+        self.analytic().initialise(points, colours)
+    }
+}
+
+/// Settings of the analytic initialiser.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct AnalyticInitialiser {

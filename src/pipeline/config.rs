@@ -58,7 +58,7 @@ pub struct PipelineConfig {
     #[serde(default)]
     pub stq: crate::stq::StqParams,
     #[serde(default)]
-    pub gaussians: crate::gaussians::AnalyticInitialiser,
+    pub gaussians: crate::gaussians::GaussiansConfig,
     #[serde(default)]
     pub render: crate::stages::render::RenderConfig,
     #[serde(default)]

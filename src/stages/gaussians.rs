@@ -29,11 +29,14 @@ impl Stage for GaussiansStage {
         "gaussians"
     }
     fn config(&self, cfg: &PipelineConfig) -> serde_json::Value {
-        serde_json::json!({ "gaussians": cfg.gaussians, "initialiser": cfg.gaussians.describe() })
+        // The analytic settings only: learned Gaussians are regressed by `render`, so this
+        // dataset (and its configuration hash) does not depend on the weights.
+        let a = cfg.gaussians.analytic();
+        serde_json::json!({ "gaussians": a, "initialiser": a.describe() })
     }
 
     fn run_shard(&self, ctx: &ShardContext) -> Result<ShardOutput> {
-        let init = &ctx.config.gaussians;
+        let init = &ctx.config.gaussians.analytic();
         let input = ctx.input(0);
         let spec = dataset::spec("gaussians")?;
         let mut writer = PartWriter::create(&ctx.output, spec, 1 << 20)?;

@@ -18,6 +18,7 @@ use crate::dataset::gaussians::decode_gaussians;
 use crate::dataset::intervals::for_each_step;
 use crate::dataset::trajectories::{read_step_context, StepContext};
 use crate::dataset::{self, PartWriter};
+use crate::gaussians::learned::LearnedInitialiser;
 use crate::geometry::{Intrinsics, Pose};
 use crate::pipeline::{PipelineConfig, ShardContext, ShardOutput, Stage, StageName};
 use crate::progress::Progress;
@@ -240,11 +241,22 @@ impl Stage for RenderStage {
         if cfg.render.device == DeviceChoice::Gpu {
             Splatter::select(DeviceChoice::Gpu, &GpuOptions::default())?;
         }
+        // Learned Gaussians: the weights must load now, not after the stages before this one.
+        if let Some(w) = cfg.gaussians.learned_weights()? {
+            LearnedInitialiser::load(&w, None)?;
+        }
         crate::world::preflight(cfg)
     }
     fn config(&self, cfg: &PipelineConfig) -> serde_json::Value {
         // Ground truth comes from the world: its scenes and camera are inputs too.
-        serde_json::json!({ "render": cfg.render, "camera": cfg.camera, "world": crate::world::world_config(cfg) })
+        let mut c =
+            serde_json::json!({ "render": cfg.render, "camera": cfg.camera, "world": crate::world::world_config(cfg) });
+        // Learned Gaussians are regressed here: the weights (path and sha256, or the seed)
+        // are this dataset's input. Analytic runs keep the configuration they had.
+        if let Ok(Some(w)) = cfg.gaussians.learned_weights() {
+            c["learned_gaussians"] = w.describe().unwrap_or_else(|e| serde_json::json!({ "error": format!("{e:#}") }));
+        }
+        c
     }
 
     fn run_shard(&self, ctx: &ShardContext) -> Result<ShardOutput> {
@@ -260,8 +272,22 @@ impl Stage for RenderStage {
         let mut progress =
             Progress::new(format!("render {}/{}", ctx.shard, ctx.shards), contexts.len() as u64, "steps");
         let mut views_done = 0u64;
+        let learned = match cfg.gaussians.learned_weights()? {
+            Some(w) => Some(LearnedInitialiser::load(&w, None)?),
+            None => None,
+        };
         for_each_step(g_path, "gaussians", |id, step, batch| {
-            let g = decode_gaussians(batch, g_path)?;
+            let mut g = decode_gaussians(batch, g_path)?;
+            if let Some(model) = &learned {
+                // Rotation, scale and opacity from the network on this step's whole P′_t;
+                // means and colours are the primitives' (stored as u8 / 255, so exact).
+                let colours: Vec<[u8; 3]> =
+                    g.features.chunks_exact(3).map(|c| [0, 1, 2].map(|k| (c[k] * 255.0).round() as u8)).collect();
+                let p = model
+                    .try_initialise(&g.means, &colours)
+                    .map_err(|e| anyhow!("{}: episode {id} step {step}: learned Gaussians: {e:#}", g_path.display()))?;
+                (g.quats, g.scales, g.opacities) = (p.quats, p.scales, p.opacities);
+            }
             let sc = contexts.get(&(id.to_string(), step)).ok_or_else(|| {
                 anyhow!(
                     "{}: episode {id} step {step} has Gaussians but no step in {}",
