@@ -114,6 +114,12 @@ pub fn run(cfg: &PipelineConfig, root: &Path, stop_after: Option<u64>) -> Result
             bail!("pretrain needs the pipeline to run the {needed} stage (pipeline.stages)");
         }
     }
+    if cfg.gaussians.initialiser != crate::gaussians::InitialiserKind::Analytic {
+        bail!(
+            "pretrain measures the learned Gaussians against the analytic initialiser's renders: leave \
+             gaussians.initialiser analytic in the pretrain pipeline"
+        );
+    }
     if cfg.render.random_targets == 0 && p.train.target_kinds.iter().any(|k| k == "random") {
         bail!("pretrain trains on random target views: set render.random_targets (1 to 3) in the pipeline");
     }
