@@ -34,7 +34,7 @@
 //! trainer's starting point: ChaCha8 from the seed, tensors drawn in [`ModelConfig::tensor_shapes`]
 //! order; Linear weights and biases uniform in ±1/√fan_in (PyTorch's default), GroupNorm gains
 //! 1 and shifts 0; the heads' last biases start at the identity rotation (1, 0, 0, 0), the
-//! geometric mean of the scale range, and opacity 0.5 (logit 0).
+//! geometric mean of the scale range, and opacity 0.9 (the analytic initialiser's; logit ln 9).
 
 pub mod heads;
 pub mod pcd_unet;
@@ -179,7 +179,8 @@ pub fn random_tensors(config: &ModelConfig, seed: u64, device: &Device) -> Resul
         } else if name == "heads.scale.fc2.bias" {
             vec![(0.5 * (smin.ln() + smax.ln())) as f32; n]
         } else if name == "heads.opacity.fc2.bias" {
-            vec![0.0; n]
+            // The analytic initialiser's opacity, 0.9: training starts where it renders.
+            vec![9f32.ln(); n]
         } else {
             if name.ends_with(".weight") {
                 fan_in = shape[1];
