@@ -110,14 +110,10 @@ impl CustomOp1 for SplatRender {
         let cols = arg.dim(1)?;
         let g = unpack(&arg.flatten_all()?.to_vec1::<f32>()?, cols)?;
         let ch = g.channels;
-        let cached = self.state.lock().unwrap().take();
-        let (state, img) = match cached {
-            Some(s) => s,
-            // A second backward through the same application: replay the forward.
-            None => {
-                let (img, state) = render_view_recorded(&g, &self.camera, &self.settings);
-                (state, img)
-            }
+        // cpu_fwd of this application left its state here; it stays for any later backward.
+        let guard = self.state.lock().unwrap();
+        let Some((state, img)) = guard.as_ref() else {
+            candle_core::bail!("splat-render: backward before forward");
         };
         let gr = grad_res.flatten_all()?.to_vec1::<f32>()?;
         let px = (img.width * img.height) as usize;
@@ -131,7 +127,7 @@ impl CustomOp1 for SplatRender {
             grads.alpha.push(p[ch]);
             grads.depth.push(p[ch + 1]);
         }
-        let v = render_view_bwd(&g, &self.camera, &self.settings, &state, &img, &grads);
+        let v = render_view_bwd(&g, &self.camera, &self.settings, state, img, &grads);
         let packed = pack(&Gaussians {
             means: v.means,
             quats: v.quats,
@@ -140,7 +136,6 @@ impl CustomOp1 for SplatRender {
             features: v.features,
             channels: ch,
         });
-        *self.state.lock().unwrap() = Some((state, img));
         Ok(Some(Tensor::from_vec(packed, (g.len(), cols), arg.device())?))
     }
 }
