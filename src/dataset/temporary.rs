@@ -208,6 +208,20 @@ pub fn untrack(dir: &Path) {
     IN_FLIGHT.lock().unwrap_or_else(|e| e.into_inner()).remove(dir);
 }
 
+/// Renames a tracked directory into place with `rename`, excluding the signal thread: the
+/// rename runs only while the directory is still registered, under the registry's lock. A
+/// signal thread that took the registry first is removing the directory file by file, and a
+/// rename in the middle would carry the half-removed directory into place as a release.
+pub fn commit_tracked(dir: &Path, rename: impl FnOnce() -> anyhow::Result<()>) -> anyhow::Result<()> {
+    let mut in_flight = IN_FLIGHT.lock().unwrap_or_else(|e| e.into_inner());
+    if !in_flight.contains(dir) {
+        anyhow::bail!("{} is being removed: the process is stopping", dir.display());
+    }
+    rename()?;
+    in_flight.remove(dir);
+    Ok(())
+}
+
 /// Set once a terminating signal is being handled: the process is about to exit, and errors
 /// of the work the signal interrupts (a file whose directory was just removed) are not news.
 static STOPPING: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
@@ -250,6 +264,28 @@ pub fn exit_on_signals() -> std::io::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_directory_the_signal_thread_took_is_never_renamed_into_place() {
+        let root = tempfile::tempdir().unwrap();
+        let (a, b) = (root.path().join("a"), root.path().join("b"));
+        for d in [&a, &b] {
+            std::fs::create_dir(d).unwrap();
+            std::fs::write(d.join("f"), b"x").unwrap();
+            track(d);
+        }
+        // `a` is committed first; then the registry is taken as the signal thread takes it.
+        commit_tracked(&a, || Ok(std::fs::rename(&a, root.path().join("a-out"))?)).unwrap();
+        let taken = std::mem::take(&mut *IN_FLIGHT.lock().unwrap());
+        assert!(taken.contains(&b) && !taken.contains(&a));
+        let mut renamed = false;
+        let r = commit_tracked(&b, || {
+            renamed = true;
+            Ok(())
+        });
+        assert!(r.is_err() && !renamed);
+        assert!(root.path().join("a-out/f").is_file());
+    }
 
     #[test]
     fn owner_reads_host_and_pid_back() {

@@ -301,9 +301,8 @@ impl Staging {
     /// Renames the finished release into place; refuses (and keeps nothing) if `out` appeared
     /// meanwhile.
     fn commit(mut self, out: &Path) -> Result<()> {
-        rename_no_replace(&self.dir, out)?;
+        temporary::commit_tracked(&self.dir, || rename_no_replace(&self.dir, out))?;
         self.done = true;
-        temporary::untrack(&self.dir);
         Ok(())
     }
 }
