@@ -282,6 +282,18 @@ class ReadTest(Synthetic):
             FutureNodes(root, split="test")
         self.assertIn("train, val_seen", str(cm.exception))
 
+    def test_dictionary_encoded_strings(self):
+        def sch(k):
+            s = schema()
+            for name in ("episode_id", "split"):
+                s = s.set(s.get_field_index(name), pa.field(name, pa.dictionary(pa.int32(), pa.utf8()), nullable=False))
+            return s
+
+        root, expected = self.root(sch=sch)
+        ds = FutureNodes(root, split="train")
+        self.assertEqual(len(ds), 6)
+        self.check_record(ds[0], expected[0], 5, keep_views=False)
+
     def test_pickles_without_the_cached_part(self):
         root, expected = self.root()
         ds = FutureNodes(root)

@@ -68,6 +68,8 @@ class FutureNodesError(ValueError):
 def _type_ok(kind: str, t: pa.DataType) -> Tuple[bool, str]:
     """Whether an Arrow type fits a column kind, and the expected type in words."""
     if kind == "str":
+        if pa.types.is_dictionary(t):  # a dictionary-encoded string column reads the same
+            t = t.value_type
         return pa.types.is_string(t) or pa.types.is_large_string(t), "utf8"
     if kind == "uint":
         return pa.types.is_integer(t), "uint32"
