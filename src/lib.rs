@@ -5,6 +5,7 @@
 
 pub mod dataset;
 pub mod encoder;
+pub mod fusion;
 pub mod gaussians;
 pub mod geometry;
 pub mod inspect;
