@@ -6,9 +6,7 @@ use std::collections::HashMap;
 use candle_core::{DType, Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use unitedvln::fusion::{
-    Branches, FusionConfig, FusionInputs, FusionNet, CONFIG_METADATA_KEY, INPUTS_METADATA_KEY,
-};
+use unitedvln::fusion::{Branches, FusionConfig, FusionInputs, FusionNet, CONFIG_METADATA_KEY, INPUTS_METADATA_KEY};
 
 fn config() -> FusionConfig {
     FusionConfig { feature_size: 8, patch: 4, width: 8, layers: 2, heads: 2, mlp: 12, attention_heads: 2, output: 6 }
@@ -106,10 +104,8 @@ impl Reference {
                 let mut mixed = vec![0.0; w];
                 for h in 0..heads {
                     let r = h * dh..(h + 1) * dh;
-                    let scores: Vec<f64> = k
-                        .iter()
-                        .map(|kj| r.clone().map(|c| qi[c] * kj[c]).sum::<f64>() / (dh as f64).sqrt())
-                        .collect();
+                    let scores: Vec<f64> =
+                        k.iter().map(|kj| r.clone().map(|c| qi[c] * kj[c]).sum::<f64>() / (dh as f64).sqrt()).collect();
                     let m = scores.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
                     let e: Vec<f64> = scores.iter().map(|s| (s - m).exp()).collect();
                     let z: f64 = e.iter().sum();
@@ -185,7 +181,8 @@ impl Reference {
             .map(|t| self.linear(&self.norm(t, "cross_attention.query_norm"), "cross_attention.query_in"))
             .collect();
         let a = self.attention(&q0, &kv, "cross_attention", self.cfg.attention_heads);
-        let rows: Vec<Vec<f64>> = q0.iter().zip(&a).map(|(q, a)| q.iter().zip(a).map(|(x, y)| x + y).collect()).collect();
+        let rows: Vec<Vec<f64>> =
+            q0.iter().zip(&a).map(|(q, a)| q.iter().zip(a).map(|(x, y)| x + y).collect()).collect();
         self.linear(&self.norm(&rows[0], "image_norm"), "image_out")
     }
 
@@ -240,6 +237,7 @@ fn forward_matches_the_loop_reference_in_f64() {
         assert_eq!(views.dims(), &[V, 6]);
         let want = reference.views(&x, branches);
         let d = max_diff(&flat(&views), &want.concat());
+        eprintln!("{branches:?}: f64 views within {d:e} of the reference");
         assert!(d <= 1e-9, "{branches:?}: views differ by {d}");
         let nodes = net.future_nodes(&views.reshape((2, 3, 6)).unwrap()).unwrap();
         assert_eq!(nodes.dims(), &[2, 6]);
@@ -263,7 +261,8 @@ fn forward_matches_the_loop_reference_in_f32() {
     let tensors: HashMap<String, Tensor> = net64.tensors().iter().map(|(n, t)| (n.clone(), to32(t))).collect();
     let net = FusionNet::from_tensors(&config(), INPUTS, tensors, DType::F32, "test").unwrap();
     assert_eq!(net.dtype(), DType::F32);
-    let x = Inputs { image_tokens: to32(&x64.image_tokens), feature_maps: to32(&x64.feature_maps), nerf: to32(&x64.nerf) };
+    let x =
+        Inputs { image_tokens: to32(&x64.image_tokens), feature_maps: to32(&x64.feature_maps), nerf: to32(&x64.nerf) };
     // The reference from the f32-rounded weights and inputs, in f64.
     let reference = Reference::new(&net);
     let views = net_views(&net, &x, Branches::United);
@@ -272,6 +271,7 @@ fn forward_matches_the_loop_reference_in_f32() {
     let got = flat(&views);
     let scale = want.concat().iter().fold(0f64, |m, v| m.max(v.abs()));
     let d = max_diff(&got, &want.concat());
+    eprintln!("f32 views within {:e} (relative) of the reference", d / scale);
     assert!(d <= 1e-5 * scale, "f32 views differ by {d} (scale {scale})");
     let nodes = flat(&net.future_nodes(&views.reshape((2, 3, 6)).unwrap()).unwrap());
     let want_nodes = reference.future(&want, 3).concat();

@@ -112,7 +112,16 @@ pub struct FusionConfig {
 
 impl Default for FusionConfig {
     fn default() -> Self {
-        FusionConfig { feature_size: 28, patch: 4, width: 256, layers: 2, heads: 4, mlp: 512, attention_heads: 4, output: 512 }
+        FusionConfig {
+            feature_size: 28,
+            patch: 4,
+            width: 256,
+            layers: 2,
+            heads: 4,
+            mlp: 512,
+            attention_heads: 4,
+            output: 512,
+        }
     }
 }
 
@@ -132,7 +141,7 @@ impl FusionConfig {
                 bail!("fuse.fusion.{name} must be at least 1");
             }
         }
-        if self.feature_size % self.patch != 0 {
+        if !self.feature_size.is_multiple_of(self.patch) {
             bail!(
                 "fuse.fusion.feature_size {} is not a multiple of fuse.fusion.patch {}",
                 self.feature_size,
@@ -140,7 +149,7 @@ impl FusionConfig {
             );
         }
         for (name, h) in [("heads", self.heads), ("attention_heads", self.attention_heads)] {
-            if self.width % h != 0 {
+            if !self.width.is_multiple_of(h) {
                 bail!("fuse.fusion.width {} is not a multiple of fuse.fusion.{name} {h}", self.width);
             }
         }
@@ -352,7 +361,10 @@ impl FusionNet {
         let mut tensors = HashMap::new();
         for (name, shape) in Self::tensor_shapes(config, inputs) {
             let t = given.remove(&name).ok_or_else(|| {
-                anyhow!("{origin}: missing tensor '{name}' (the fusion config wants shape {}){hint}", shape_text(&shape))
+                anyhow!(
+                    "{origin}: missing tensor '{name}' (the fusion config wants shape {}){hint}",
+                    shape_text(&shape)
+                )
             })?;
             if t.dims() != shape.as_slice() {
                 bail!(
@@ -390,7 +402,8 @@ impl FusionNet {
         let (want_config, want_inputs) = (serde_json::to_value(config)?, serde_json::to_value(inputs)?);
         let differs = difference("fuse.fusion", &file_config, &want_config)
             .or_else(|| difference("fusion inputs", &file_inputs, &want_inputs));
-        let hint = differs.as_ref().map(|d| format!("; the file was made with other settings ({d})")).unwrap_or_default();
+        let hint =
+            differs.as_ref().map(|d| format!("; the file was made with other settings ({d})")).unwrap_or_default();
         let mut given = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
             .map_err(|e| anyhow!("{origin}: not a readable safetensors file: {e}"))?;
         let net = Self::from_tensors_hinted(config, inputs, &mut given, dtype, &origin, &hint)?;
@@ -407,10 +420,11 @@ impl FusionNet {
             (CONFIG_METADATA_KEY.to_string(), serde_json::to_string(&self.config)?),
             (INPUTS_METADATA_KEY.to_string(), serde_json::to_string(&self.inputs)?),
         ]);
-        let named: Vec<(String, &Tensor)> =
-            Self::tensor_shapes(&self.config, self.inputs).into_iter().map(|(n, _)| (n.clone(), self.tensor(&n))).collect();
-        let bytes =
-            safetensors::serialize(named, Some(meta)).map_err(|e| anyhow!("saving {}: {e}", path.display()))?;
+        let named: Vec<(String, &Tensor)> = Self::tensor_shapes(&self.config, self.inputs)
+            .into_iter()
+            .map(|(n, _)| (n.clone(), self.tensor(&n)))
+            .collect();
+        let bytes = safetensors::serialize(named, Some(meta)).map_err(|e| anyhow!("saving {}: {e}", path.display()))?;
         crate::dataset::io::write_atomic(path, &bytes)
     }
 
@@ -478,7 +492,11 @@ impl FusionNet {
     /// The future nodes (N, output) of N nodes from their views' representations
     /// (N, V, output), V ≥ 1: the mean over views, then the `future` projection. Not normalised.
     pub fn future_nodes(&self, views: &Tensor) -> Result<Tensor> {
-        self.check_input("future_nodes views", views, &[("N", None), ("V", None), ("output", Some(self.config.output))])?;
+        self.check_input(
+            "future_nodes views",
+            views,
+            &[("N", None), ("V", None), ("output", Some(self.config.output))],
+        )?;
         self.linear(&views.mean(1)?, "future")
     }
 
@@ -543,13 +561,14 @@ impl FusionNet {
         let (p, g, w) = (cfg.patch, cfg.grid(), cfg.width);
         // The convolution with kernel = stride = patch is a product over each patch's
         // (D, p, p) values; patches row-major, as the convolution's output flattened.
-        let patches = maps
-            .reshape((views, d, g, p, g, p))?
-            .permute((0, 2, 4, 1, 3, 5))?
-            .contiguous()?
-            .reshape((views, g * g, d * p * p))?;
+        let patches = maps.reshape((views, d, g, p, g, p))?.permute((0, 2, 4, 1, 3, 5))?.contiguous()?.reshape((
+            views,
+            g * g,
+            d * p * p,
+        ))?;
         let kernel = self.tensor("feature_encoder.patch.weight").reshape((w, d * p * p))?;
-        let patches = patches.broadcast_matmul(&kernel.t()?)?.broadcast_add(self.tensor("feature_encoder.patch.bias"))?;
+        let patches =
+            patches.broadcast_matmul(&kernel.t()?)?.broadcast_add(self.tensor("feature_encoder.patch.bias"))?;
         let class = self.tensor("feature_encoder.class_token").reshape((1, 1, w))?.broadcast_as((views, 1, w))?;
         let mut x = Tensor::cat(&[&class.contiguous()?, &patches], 1)?
             .broadcast_add(&self.tensor("feature_encoder.position_embedding").unsqueeze(0)?)?;
@@ -569,8 +588,10 @@ impl FusionNet {
     fn image_term(&self, image_tokens: &Tensor, maps: &Tensor) -> Result<Tensor> {
         let keys_values = self.encode_features(maps)?;
         let class = image_tokens.narrow(1, 0, 1)?;
-        let queries = self.linear(&self.layer_norm(&class, "cross_attention.query_norm")?, "cross_attention.query_in")?;
-        let attended = (&queries + self.attention(&queries, &keys_values, "cross_attention", self.config.attention_heads)?)?;
+        let queries =
+            self.linear(&self.layer_norm(&class, "cross_attention.query_norm")?, "cross_attention.query_in")?;
+        let attended =
+            (&queries + self.attention(&queries, &keys_values, "cross_attention", self.config.attention_heads)?)?;
         let f_rf = attended.squeeze(1)?;
         self.linear(&self.layer_norm(&f_rf, "image_norm")?, "image_out")
     }
