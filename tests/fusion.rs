@@ -546,3 +546,22 @@ fn settings_and_inputs_are_checked() {
     let e = net.future_nodes(&z(&[2, 0, 6])).unwrap_err().to_string();
     assert!(e.contains("future_nodes"), "{e}");
 }
+
+#[test]
+fn default_sizes_run_in_f32() {
+    let cfg = FusionConfig::default();
+    let inputs = FusionInputs { image_hidden: 768, feature_channels: 32, nerf_embedding: 512 };
+    let net = FusionNet::random(&cfg, inputs, 16, DType::F32).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(17);
+    let f32_tensor =
+        |rng: &mut ChaCha8Rng, shape: &[usize]| random_tensor(rng, shape, 1.0).to_dtype(DType::F32).unwrap();
+    let views = 12;
+    let image = f32_tensor(&mut rng, &[views, 197, 768]);
+    let maps = f32_tensor(&mut rng, &[views, 32, 28, 28]);
+    let nerf = f32_tensor(&mut rng, &[views, 512]);
+    let v = net.views(Some(&image), Some(&maps), Some(&nerf), Branches::United).unwrap();
+    assert_eq!(v.dims(), &[views, 512]);
+    let nodes = net.future_nodes(&v.reshape((1, views, 512)).unwrap()).unwrap();
+    assert_eq!(nodes.dims(), &[1, 512]);
+    assert!(flat(&nodes).iter().all(|x| x.is_finite()));
+}
