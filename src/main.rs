@@ -187,6 +187,8 @@ enum Command {
     Encode(RunArgs),
     /// Stage `targets`: CLIP embeddings of the ground truth of every rendered view (renders → clip_targets).
     Targets(RunArgs),
+    /// Stage `fuse`: the future-node feature of every candidate waypoint, from its rendered 12-view future panorama (gaussians → future_nodes).
+    Fuse(RunArgs),
     /// List, print or check dataset schemas.
     Schema {
         #[command(subcommand)]
@@ -718,6 +720,7 @@ fn main() -> ExitCode {
         Command::Quality(a) => run(a, Some(StageName::Quality)),
         Command::Encode(a) => run(a, Some(StageName::Encode)),
         Command::Targets(a) => run(a, Some(StageName::Targets)),
+        Command::Fuse(a) => run(a, Some(StageName::Fuse)),
         Command::Schema { action } => match action {
             SchemaAction::List => {
                 for s in dataset::schema::all() {

@@ -16,6 +16,8 @@ const SUBCOMMANDS: &[&str] = &[
     "quality",
     "encode",
     "targets",
+    "fuse",
+    "pretrain",
     "splat",
     "embed",
     "report",

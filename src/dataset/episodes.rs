@@ -15,6 +15,8 @@ pub struct EpisodeRow {
     pub split: String,
     pub reference_path: Vec<[f64; 3]>,
     pub start_heading: f64,
+    /// Where the episode ends (the success radius is measured from here).
+    pub goal_position: [f64; 3],
 }
 
 /// Reads the rows of an `episodes` part.
@@ -27,6 +29,8 @@ pub fn read_episodes(path: &Path) -> Result<Vec<EpisodeRow>> {
         let splits = column::<StringArray>(&batch, "split", path)?;
         let paths = column::<ListArray>(&batch, "reference_path", path)?;
         let headings = column::<Float32Array>(&batch, "start_heading", path)?;
+        let goals = column::<FixedSizeListArray>(&batch, "goal_position", path)?;
+        let goal_values = goals.values().as_any().downcast_ref::<Float32Array>().expect("schema checked");
         for r in 0..batch.num_rows() {
             let row = out.len();
             let pts = paths.value(r);
@@ -44,12 +48,17 @@ pub fn read_episodes(path: &Path) -> Result<Vec<EpisodeRow>> {
             if !h.is_finite() {
                 bail!("{}: row {row}: start_heading is not finite", path.display());
             }
+            let g = &goal_values.values()[3 * r..3 * r + 3];
+            if g.iter().any(|v| !v.is_finite()) {
+                bail!("{}: row {row}: goal_position is not finite", path.display());
+            }
             out.push(EpisodeRow {
                 episode_id: ids.value(r).to_string(),
                 scene_id: scenes.value(r).to_string(),
                 split: splits.value(r).to_string(),
                 reference_path,
                 start_heading: h as f64,
+                goal_position: [g[0] as f64, g[1] as f64, g[2] as f64],
             });
         }
     }

@@ -48,44 +48,15 @@ impl FeatureCloud {
     /// `step`, in file order. Rows with a non-finite position, direction or feature, or a
     /// scale that is not positive, are errors naming the file and row.
     pub fn read_episode(part: &Path, episode: &str, step: u32) -> Result<FeatureCloud> {
-        let spec = super::spec("feature_cloud")?;
-        let wanted = ["episode_id", "step", "x", "y", "z", "theta", "scale", "feature"];
-        let reader = open_part_columns(part, spec, 1 << 14, Some(&wanted))?;
         let mut cloud = FeatureCloud::default();
         let mut row = 0usize;
-        for batch in reader {
+        for batch in open_cloud_part(part)? {
             let batch = batch?;
-            let ids = column::<StringArray>(&batch, "episode_id", part)?;
-            let steps = column::<UInt32Array>(&batch, "step", part)?;
-            let [x, y, z, theta, scale] =
-                ["x", "y", "z", "theta", "scale"].map(|c| column::<Float32Array>(&batch, c, part));
-            let (x, y, z, theta, scale) = (x?, y?, z?, theta?, scale?);
-            let feature = column::<FixedSizeListArray>(&batch, "feature", part)?;
-            let width = feature.value_length() as usize;
-            if cloud.width == 0 {
-                cloud.width = width;
-            }
-            let values =
-                feature.values().as_any().downcast_ref::<Float32Array>().ok_or_else(|| {
-                    anyhow::anyhow!("{}: column 'feature' does not hold float32 values", part.display())
-                })?;
+            let rows = CloudRows::new(&batch, part)?;
             for r in 0..batch.num_rows() {
-                let at = row + r;
-                if ids.value(r) != episode || steps.value(r) > step {
-                    continue;
+                if rows.ids.value(r) == episode && rows.steps.value(r) <= step {
+                    rows.push_checked(&mut cloud, r, row + r, part)?;
                 }
-                let p = [x.value(r), y.value(r), z.value(r)];
-                let f = &values.values()[r * width..(r + 1) * width];
-                if p.iter().any(|v| !v.is_finite()) || !theta.value(r).is_finite() {
-                    bail!("{}: row {at}: the point's position and direction must be finite", part.display());
-                }
-                if !(scale.value(r) > 0.0 && scale.value(r).is_finite()) {
-                    bail!("{}: row {at}: scale {} is not a positive number", part.display(), scale.value(r));
-                }
-                if f.iter().any(|v| !v.is_finite()) {
-                    bail!("{}: row {at}: the feature holds a value that is not finite", part.display());
-                }
-                cloud.push(p, theta.value(r), scale.value(r), f);
             }
             row += batch.num_rows();
         }
@@ -93,5 +64,153 @@ impl FeatureCloud {
             bail!("{}: no feature-cloud rows of episode {episode} at or before step {step}", part.display());
         }
         Ok(cloud)
+    }
+}
+
+const CLOUD_COLUMNS: [&str; 8] = ["episode_id", "step", "x", "y", "z", "theta", "scale", "feature"];
+
+fn open_cloud_part(part: &Path) -> Result<super::io::PartReader> {
+    open_part_columns(part, super::spec("feature_cloud")?, 1 << 14, Some(&CLOUD_COLUMNS))
+}
+
+/// The columns of one batch of a `feature_cloud` part.
+struct CloudRows<'a> {
+    ids: &'a StringArray,
+    steps: &'a UInt32Array,
+    xyz: [&'a Float32Array; 3],
+    theta: &'a Float32Array,
+    scale: &'a Float32Array,
+    values: &'a Float32Array,
+    width: usize,
+}
+
+impl<'a> CloudRows<'a> {
+    fn new(batch: &'a arrow::array::RecordBatch, part: &Path) -> Result<CloudRows<'a>> {
+        let f = |c: &str| column::<Float32Array>(batch, c, part);
+        let feature = column::<FixedSizeListArray>(batch, "feature", part)?;
+        let values = feature
+            .values()
+            .as_any()
+            .downcast_ref::<Float32Array>()
+            .ok_or_else(|| anyhow::anyhow!("{}: column 'feature' does not hold float32 values", part.display()))?;
+        Ok(CloudRows {
+            ids: column::<StringArray>(batch, "episode_id", part)?,
+            steps: column::<UInt32Array>(batch, "step", part)?,
+            xyz: [f("x")?, f("y")?, f("z")?],
+            theta: f("theta")?,
+            scale: f("scale")?,
+            values,
+            width: feature.value_length() as usize,
+        })
+    }
+
+    /// Appends row `r` (row `at` of the file) to `cloud`, checked.
+    fn push_checked(&self, cloud: &mut FeatureCloud, r: usize, at: usize, part: &Path) -> Result<()> {
+        if cloud.width == 0 {
+            cloud.width = self.width;
+        }
+        let p = self.xyz.map(|c| c.value(r));
+        let (theta, scale) = (self.theta.value(r), self.scale.value(r));
+        let f = &self.values.values()[r * self.width..(r + 1) * self.width];
+        if p.iter().any(|v| !v.is_finite()) || !theta.is_finite() {
+            bail!("{}: row {at}: the point's position and direction must be finite", part.display());
+        }
+        if !(scale > 0.0 && scale.is_finite()) {
+            bail!("{}: row {at}: scale {scale} is not a positive number", part.display());
+        }
+        if f.iter().any(|v| !v.is_finite()) {
+            bail!("{}: row {at}: the feature holds a value that is not finite", part.display());
+        }
+        cloud.push(p, theta, scale, f);
+        Ok(())
+    }
+}
+
+/// The feature cloud of one episode, every step: M_t for any t without rereading the part.
+#[derive(Debug, Clone, Default)]
+pub struct EpisodeCloud {
+    pub cloud: FeatureCloud,
+    /// The step of each point.
+    pub steps: Vec<u32>,
+}
+
+impl EpisodeCloud {
+    /// M_t: the points of steps ≤ `step`, in file order.
+    pub fn at_step(&self, step: u32) -> FeatureCloud {
+        let mut out = FeatureCloud { width: self.cloud.width, ..FeatureCloud::default() };
+        for (i, &s) in self.steps.iter().enumerate() {
+            if s <= step {
+                out.push(self.cloud.xyz[i], self.cloud.theta[i], self.cloud.scale[i], self.cloud.feature(i));
+            }
+        }
+        out
+    }
+}
+
+/// Reads a `feature_cloud` part once, front to back, one episode at a time: a stage that
+/// walks its main input episode by episode (in the same episode_id order) asks for each in
+/// turn, and memory holds one episode's cloud, not the part's.
+pub struct FeatureCloudEpisodes {
+    part: std::path::PathBuf,
+    reader: super::io::PartReader,
+    /// The rest of the batch being read, and the file row of its first row.
+    pending: Option<(arrow::array::RecordBatch, usize)>,
+    row: usize,
+    last: Option<String>,
+}
+
+impl FeatureCloudEpisodes {
+    pub fn open(part: &Path) -> Result<FeatureCloudEpisodes> {
+        Ok(FeatureCloudEpisodes {
+            part: part.to_path_buf(),
+            reader: open_cloud_part(part)?,
+            pending: None,
+            row: 0,
+            last: None,
+        })
+    }
+
+    /// The rows of `episode`, skipping earlier episodes. Episodes must be asked for in
+    /// ascending episode_id order (the order of every part); an episode with no rows gives
+    /// an empty cloud.
+    pub fn episode(&mut self, episode: &str) -> Result<EpisodeCloud> {
+        if self.last.as_deref().is_some_and(|l| episode <= l) {
+            bail!(
+                "{}: episode {episode} was asked for after {} (episodes must come in ascending order)",
+                self.part.display(),
+                self.last.as_deref().unwrap_or_default()
+            );
+        }
+        self.last = Some(episode.to_string());
+        let mut out = EpisodeCloud::default();
+        loop {
+            let (batch, first) = match self.pending.take() {
+                Some(b) => b,
+                None => match self.reader.next() {
+                    Some(b) => {
+                        let b = b?;
+                        let first = self.row;
+                        self.row += b.num_rows();
+                        (b, first)
+                    }
+                    None => return Ok(out),
+                },
+            };
+            let rows = CloudRows::new(&batch, &self.part)?;
+            let mut r = 0;
+            while r < batch.num_rows() && rows.ids.value(r) < episode {
+                r += 1;
+            }
+            while r < batch.num_rows() && rows.ids.value(r) == episode {
+                rows.push_checked(&mut out.cloud, r, first + r, &self.part)?;
+                out.steps.push(rows.steps.value(r));
+                r += 1;
+            }
+            if r < batch.num_rows() {
+                // A later episode starts here: keep the rest for the next call.
+                self.pending = Some((batch.slice(r, batch.num_rows() - r), first + r));
+                return Ok(out);
+            }
+        }
     }
 }

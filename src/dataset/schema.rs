@@ -21,6 +21,7 @@ const SCHEMA_FILES: &[(&str, &str)] = &[
     ("feature_cloud", include_str!("../../schemas/feature_cloud.json")),
     ("clip_targets", include_str!("../../schemas/clip_targets.json")),
     ("embeddings", include_str!("../../schemas/embeddings.json")),
+    ("future_nodes", include_str!("../../schemas/future_nodes.json")),
 ];
 
 #[derive(Debug, Clone)]

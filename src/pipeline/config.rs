@@ -21,6 +21,7 @@ pub enum StageName {
     Quality,
     Encode,
     Targets,
+    Fuse,
 }
 
 impl StageName {
@@ -35,6 +36,7 @@ impl StageName {
             StageName::Quality => "quality",
             StageName::Encode => "encode",
             StageName::Targets => "targets",
+            StageName::Fuse => "fuse",
         }
     }
 }
@@ -63,6 +65,8 @@ pub struct PipelineConfig {
     pub render: crate::stages::render::RenderConfig,
     #[serde(default)]
     pub encoder: crate::stages::encode::EncoderSettings,
+    #[serde(default)]
+    pub fuse: crate::stages::fuse::FuseConfig,
     /// `unitedvln pretrain` (not a stage: no dataset depends on it).
     #[serde(default)]
     pub pretrain: crate::pretrain::PretrainConfig,

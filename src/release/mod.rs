@@ -49,7 +49,7 @@ pub struct ReleaseRequest {
 
 /// The datasets whose bytes depend on the CPU they were computed on: gemm, under candle,
 /// chooses its kernels and cache blocking from the CPU.
-const CLIP_STAGES: [StageName; 2] = [StageName::Encode, StageName::Targets];
+const CLIP_STAGES: [StageName; 3] = [StageName::Encode, StageName::Targets, StageName::Fuse];
 
 fn single_line(what: &str, v: &str) -> Result<()> {
     if v.trim().is_empty() {

@@ -2,6 +2,7 @@
 
 pub mod encode;
 pub mod episodes;
+pub mod fuse;
 pub mod gaussians;
 pub mod project;
 pub mod quality;
@@ -23,5 +24,6 @@ pub fn stage(name: StageName) -> &'static dyn Stage {
         StageName::Quality => &quality::QualityStage,
         StageName::Encode => &encode::EncodeStage,
         StageName::Targets => &targets::TargetsStage,
+        StageName::Fuse => &fuse::FuseStage,
     }
 }

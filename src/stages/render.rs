@@ -165,6 +165,29 @@ fn holdout_targets(c: &CaptureWorld, frames: &[usize], visited: &[[f64; 3]]) -> 
         .collect()
 }
 
+/// The Gaussians of one step of a `gaussians` part, as the render stages splat them: the
+/// stored (analytic) ones, or with learned Gaussians the network's rotation, scale and
+/// opacity on the step's whole P′_t (means and colours stay the primitives').
+pub fn step_gaussians(
+    batch: &RecordBatch,
+    g_path: &std::path::Path,
+    learned: Option<&LearnedInitialiser>,
+    id: &str,
+    step: u32,
+) -> Result<Gaussians> {
+    let mut g = decode_gaussians(batch, g_path)?;
+    if let Some(model) = learned {
+        // Colours are stored as u8 / 255, so this is exact.
+        let colours: Vec<[u8; 3]> =
+            g.features.chunks_exact(3).map(|c| [0, 1, 2].map(|k| (c[k] * 255.0).round() as u8)).collect();
+        let p = model
+            .try_initialise(&g.means, &colours)
+            .map_err(|e| anyhow!("{}: episode {id} step {step}: learned Gaussians: {e:#}", g_path.display()))?;
+        (g.quats, g.scales, g.opacities) = (p.quats, p.scales, p.opacities);
+    }
+    Ok(g)
+}
+
 /// What one step's targets are rendered with.
 struct TargetBatch<'a> {
     cfg: &'a PipelineConfig,
@@ -277,17 +300,7 @@ impl Stage for RenderStage {
             None => None,
         };
         for_each_step(g_path, "gaussians", |id, step, batch| {
-            let mut g = decode_gaussians(batch, g_path)?;
-            if let Some(model) = &learned {
-                // Rotation, scale and opacity from the network on this step's whole P′_t;
-                // means and colours are the primitives' (stored as u8 / 255, so exact).
-                let colours: Vec<[u8; 3]> =
-                    g.features.chunks_exact(3).map(|c| [0, 1, 2].map(|k| (c[k] * 255.0).round() as u8)).collect();
-                let p = model
-                    .try_initialise(&g.means, &colours)
-                    .map_err(|e| anyhow!("{}: episode {id} step {step}: learned Gaussians: {e:#}", g_path.display()))?;
-                (g.quats, g.scales, g.opacities) = (p.quats, p.scales, p.opacities);
-            }
+            let g = step_gaussians(batch, g_path, learned.as_ref(), id, step)?;
             let sc = contexts.get(&(id.to_string(), step)).ok_or_else(|| {
                 anyhow!(
                     "{}: episode {id} step {step} has Gaussians but no step in {}",

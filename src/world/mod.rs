@@ -138,6 +138,20 @@ impl World {
         }
     }
 
+    /// The geodesic distance (metres): the shortest walkable floor path between two points
+    /// on the nav map of `from`'s storey, as VLN-CE measures distance to goal. None where no
+    /// path joins them (a point off the map) and in a capture, which has no nav map.
+    pub fn geodesic_distance(&self, from: [f64; 3], to: [f64; 3]) -> Result<Option<f64>> {
+        let path = |nav: &NavMap| {
+            nav.shortest_path((from[0], from[2]), (to[0], to[2])).map(|p| crate::sim::navmap::polyline_length(&p))
+        };
+        match self {
+            World::House(h) => Ok(path(&h.nav)),
+            World::Mesh(m) => Ok(path(&*m.nav_at(from)?)),
+            World::Capture(_) => Ok(None),
+        }
+    }
+
     /// Candidate waypoints around an agent pose (the CWP-style rule of [`sim::candidates`]
     /// on the world's nav grid at the agent's storey).
     pub fn candidates(&self, position: [f64; 3], heading: f64, min: f64, max: f64) -> Result<Vec<Candidate>> {

@@ -39,7 +39,7 @@ pub enum Sampling {
     Hnr,
 }
 
-/// `[render.volume]`.
+/// `[fuse.volume]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct VolumeSettings {
@@ -90,18 +90,18 @@ impl VolumeSettings {
 
     pub fn check(&self) -> Result<()> {
         if self.rays == 0 || self.samples == 0 || self.neighbours == 0 {
-            bail!("render.volume: rays, samples and neighbours must be at least 1");
+            bail!("fuse.volume: rays, samples and neighbours must be at least 1");
         }
         if !(self.near.is_finite() && self.far.is_finite() && self.near >= 0.0 && self.far > self.near) {
-            bail!("render.volume: need 0 <= near < far (got near {} and far {})", self.near, self.far);
+            bail!("fuse.volume: need 0 <= near < far (got near {} and far {})", self.near, self.far);
         }
         for (name, r) in [("search_radius", self.search_radius), ("query_radius", self.query_radius)] {
             if !(r.is_finite() && r > 0.0) {
-                bail!("render.volume.{name} must be a positive number of metres (got {r})");
+                bail!("fuse.volume.{name} must be a positive number of metres (got {r})");
             }
         }
         if self.sampling == Sampling::Hnr && self.hnr_samples_per_ray == 0 {
-            bail!("render.volume.hnr_samples_per_ray must be at least 1");
+            bail!("fuse.volume.hnr_samples_per_ray must be at least 1");
         }
         self.network.check()
     }
@@ -137,7 +137,7 @@ impl VolumeRenderer {
     pub fn with_net(settings: &VolumeSettings, net: VolumeNet) -> Result<VolumeRenderer> {
         settings.check()?;
         if net.side != settings.rays {
-            bail!("the network was built for {0}x{0} rays, render.volume.rays is {1}", net.side, settings.rays);
+            bail!("the network was built for {0}x{0} rays, fuse.volume.rays is {1}", net.side, settings.rays);
         }
         Ok(VolumeRenderer { settings: settings.clone(), net })
     }

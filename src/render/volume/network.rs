@@ -38,7 +38,7 @@ use super::sampling::Samples;
 use super::sparse::SparseRows;
 use crate::dataset::feature_cloud::FeatureCloud;
 
-/// Sizes of the networks (`[render.volume.network]`).
+/// Sizes of the networks (`[fuse.volume.network]`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct VolumeNetConfig {
@@ -101,11 +101,11 @@ impl VolumeNetConfig {
         ];
         for (name, v) in positive {
             if v == 0 {
-                bail!("render.volume.network.{name} must be at least 1");
+                bail!("fuse.volume.network.{name} must be at least 1");
             }
         }
         if self.width % self.view_heads != 0 {
-            bail!("render.volume.network: width {} is not a multiple of view_heads {}", self.width, self.view_heads);
+            bail!("fuse.volume.network: width {} is not a multiple of view_heads {}", self.width, self.view_heads);
         }
         Ok(())
     }
@@ -224,7 +224,7 @@ impl VolumeNet {
         for (name, shape) in config.tensor_shapes(side) {
             let t = given.remove(&name).ok_or_else(|| {
                 anyhow!(
-                    "{origin}: missing tensor '{name}' (shape {}); the sizes come from [render.volume]",
+                    "{origin}: missing tensor '{name}' (shape {}); the sizes come from [fuse.volume]",
                     shape_text(&shape)
                 )
             })?;
@@ -310,7 +310,7 @@ impl VolumeNet {
     ) -> Result<RenderedRays> {
         if cloud.width != self.config.feature {
             bail!(
-                "the feature cloud's features are {} wide, render.volume.network.feature is {}",
+                "the feature cloud's features are {} wide, fuse.volume.network.feature is {}",
                 cloud.width,
                 self.config.feature
             );
