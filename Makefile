@@ -14,6 +14,7 @@ shards: build
 # Tests run in release: the ray caster and projection are exercised over whole images.
 test:
 	$(CARGO) test --release --locked
+	tools/python_tests.sh
 
 bench:
 	$(CARGO) bench --locked --bench simulator

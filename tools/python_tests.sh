@@ -8,7 +8,8 @@
 # Torch is not installed here (too big for CI): the torch tests skip, each with one line. When
 # UNITEDVLN_PYTHON_TORCH names a python that has torch (and numpy, pyarrow), the suite also
 # runs with it on the source tree (PYTHONPATH=python), and there a missing torch fails.
-# UNITEDVLN_FUTURE_NODES_ROOT (a pipeline output root) makes the suite check that real output too.
+# UNITEDVLN_FUTURE_NODES_ROOT (a pipeline output root) makes the suite check that real output;
+# unset, it is the tiny fuse pipeline's output, when target/release/unitedvln is built.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 venv=target/python-venv
@@ -35,6 +36,18 @@ if ! "$venv/bin/python" -c 'import pip' >/dev/null 2>&1; then
         rm -rf "$venv"
         unavailable "python3 cannot create a virtual environment (apt-get install python3-venv): $(printf '%s' "$log" | tail -n 1)"
     fi
+fi
+
+# The loader against real output: the tiny fuse pipeline, run by the binary that `cargo test
+# --release` (make test's first step) built. A rerun finds it up to date.
+if [ -z "${UNITEDVLN_FUTURE_NODES_ROOT:-}" ] && [ -x target/release/unitedvln ]; then
+    echo "python tests: data_samples/tiny_fuse.toml into target/python-tiny"
+    if ! log=$(target/release/unitedvln run data_samples/tiny_fuse.toml --out target/python-tiny 2>&1); then
+        printf '%s\n' "$log" >&2
+        echo "python tests: the tiny fuse pipeline failed" >&2
+        exit 1
+    fi
+    export UNITEDVLN_FUTURE_NODES_ROOT=target/python-tiny
 fi
 
 echo "python tests: pip install ./python into $venv"
