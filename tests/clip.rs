@@ -308,3 +308,58 @@ fn fused_exp_is_within_two_ulp() {
     assert!(exp(88.7).is_finite() && exp(88.8) == f32::INFINITY);
     assert!(exp(f32::NAN).is_nan());
 }
+
+#[test]
+fn autograd_forward_matches_transformers_and_its_gradient_finite_differences() {
+    use candle_core::{DType, Device, Tensor, Var};
+    // The Hugging Face golden outputs, through the differentiable tower.
+    let m = meta();
+    let weights = Weights::File(format!("{DIR}/model.safetensors").into());
+    let enc = ClipVision::load_with(&weights, &tiny(), Forward::Autograd).unwrap();
+    let out = enc.forward(&enc.batch(input_batch(2, 224), 2).unwrap()).unwrap();
+    let gold = f32s(&format!("{DIR}/outputs.bin"));
+    let mut off = 0;
+    for a in m["arrays"].as_array().unwrap() {
+        let n: usize = a["shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).product();
+        let got = match a["name"].as_str().unwrap() {
+            "last_hidden_state" => &out.last_hidden,
+            "pooler_output" => &out.pooled,
+            "image_embeds" => &out.image_embeds,
+            other => panic!("unexpected array {other}"),
+        };
+        let err = max_abs(&got.flatten_all().unwrap().to_vec1::<f32>().unwrap(), &gold[off..off + n]);
+        off += n;
+        assert!(err <= 1e-4, "{}: {err}", a["name"]);
+    }
+    // Gradients reach the pixels (candle-transformers' forward gives none: its LayerNorm op
+    // has no backward), and agree with central differences in f64.
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = ClipConfig { hidden: 24, intermediate: 40, layers: 2, heads: 3, patch: 8, image: 16, projection: 8 };
+    let path = dir.path().join("w.safetensors");
+    strong_weights(&cfg, 5, &path);
+    let tensors = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
+    let vb = candle_nn::VarBuilder::from_tensors(tensors, DType::F64, &Device::Cpu);
+    let tower = unitedvln::encoder::autograd_tower::AutogradTower::new(vb.pp("vision_model"), &cfg).unwrap();
+    let x: Vec<f64> = input_batch(1, 16).into_iter().map(f64::from).collect();
+    let probe: Vec<f64> = (0..3 * 24).map(|i| ((i * 7 % 11) as f64 - 5.0) / 5.0).collect();
+    let probe = Tensor::from_vec(probe, (3, 24), &Device::Cpu).unwrap();
+    let loss = |px: &Tensor| -> Tensor {
+        let (h, pooled) = tower.forward(px).unwrap();
+        // The class token, a patch token and the pooled output.
+        let rows = Tensor::cat(&[h.get(0).unwrap().narrow(0, 0, 2).unwrap(), pooled], 0).unwrap();
+        (rows * &probe).unwrap().sum_all().unwrap()
+    };
+    let px = Var::from_tensor(&Tensor::from_vec(x.clone(), (1, 3, 16, 16), &Device::Cpu).unwrap()).unwrap();
+    let grad = loss(px.as_tensor()).backward().unwrap().get(px.as_tensor()).expect("a gradient").clone();
+    let grad: Vec<f64> = grad.flatten_all().unwrap().to_vec1().unwrap();
+    let h = 1e-5;
+    for k in [0usize, 37, 300, 511, 767] {
+        let at = |d: f64| {
+            let mut y = x.clone();
+            y[k] += d;
+            loss(&Tensor::from_vec(y, (1, 3, 16, 16), &Device::Cpu).unwrap()).to_scalar::<f64>().unwrap()
+        };
+        let numeric = (at(h) - at(-h)) / (2.0 * h);
+        assert!((grad[k] - numeric).abs() <= 1e-6 * (1.0 + numeric.abs()), "pixel {k}: {} vs {numeric}", grad[k]);
+    }
+}

@@ -236,12 +236,12 @@ fn every_candidate_of_every_step_has_a_row_and_the_teacher_walks_the_nav_map() {
                 other => panic!("step {} candidate {c}: reachability differs: {other:?}", s.step),
             }
             // Widths, finiteness, the ghost feature's unit norm, 12 views × the node width.
-            assert_eq!(n.future.len(), 24);
+            assert_eq!(n.future.len(), 32);
             assert!(n.future.iter().all(|x| x.is_finite()));
             assert_eq!(n.ghost.len(), 32);
             let norm: f32 = n.ghost.iter().map(|x| x * x).sum::<f32>().sqrt();
             assert!((norm - 1.0).abs() < 1e-5, "{norm}");
-            assert_eq!(n.views.as_ref().map(Vec::len), Some(12 * 24));
+            assert_eq!(n.views.as_ref().map(Vec::len), Some(12 * 32));
         }
         // The teacher: the smallest goal distance, and the closest by the grid search too.
         let picked: Vec<usize> = rows.iter().enumerate().filter(|(_, n)| n.teacher).map(|(c, _)| c).collect();
@@ -283,7 +283,7 @@ fn the_future_node_is_the_projection_of_the_mean_of_its_stored_views() {
     let inputs = FusionInputs { image_hidden: 64, feature_channels: 64, nerf_embedding: 24 };
     let net = FusionNet::random(&cfg.fuse.fusion, inputs, 0, DType::F32).unwrap();
     for n in read_nodes(&out) {
-        let views = Tensor::from_vec(n.views.clone().unwrap(), (1, 12, 24), &Device::Cpu).unwrap();
+        let views = Tensor::from_vec(n.views.clone().unwrap(), (1, 12, 32), &Device::Cpu).unwrap();
         let future = net.future_nodes(&views).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
         for (a, b) in future.iter().zip(&n.future) {
             assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "{a} vs {b}");

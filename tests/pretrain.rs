@@ -44,7 +44,7 @@ fn loss_gradient_matches_finite_differences() {
     let (h, w, c) = (16, 18, 3);
     let (a, b) = (random_image(3, h, w, c), random_image(4, h, w, c));
     let to64 = |v: &[f32]| v.iter().map(|&x| x as f64).collect::<Vec<f64>>();
-    let weights = LossWeights { l1: 0.7, l2: 1.3, ssim: 0.9 };
+    let weights = LossWeights { l1: 0.7, l2: 1.3, ssim: 0.9, feature: 0.0 };
     let loss_of = |v: &[f64]| -> f64 {
         let x = Tensor::from_vec(v.to_vec(), (h, w, c), &Device::Cpu).unwrap();
         let y = Tensor::from_vec(to64(&b), (h, w, c), &Device::Cpu).unwrap();

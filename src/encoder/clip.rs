@@ -152,10 +152,13 @@ pub enum Forward {
     Fused,
     /// candle-transformers' `ClipVisionTransformer`, op for op.
     Reference,
+    /// Every op with a backward (gradients reach the pixels; for training through a frozen CLIP).
+    Autograd,
 }
 
 enum Tower {
     Fused(VisionTower),
+    Autograd(super::autograd_tower::AutogradTower),
     /// candle-transformers' model keeps its post-layernorm private; the projected patch grid
     /// needs it, so it is loaded a second time beside the model.
     Reference(ClipVisionTransformer, candle_nn::LayerNorm),
@@ -166,6 +169,7 @@ impl Tower {
     fn post_layernorm(&self, x: &Tensor) -> Result<Tensor> {
         Ok(match self {
             Tower::Fused(t) => t.post_layernorm(x)?,
+            Tower::Autograd(t) => t.post_layernorm(x)?,
             Tower::Reference(_, ln) => ln.forward(x)?,
         })
     }
@@ -312,6 +316,9 @@ impl ClipVision {
         };
         let tower = match forward {
             Forward::Fused => Tower::Fused(VisionTower::new(vb.pp("vision_model"), config)?),
+            Forward::Autograd => {
+                Tower::Autograd(super::autograd_tower::AutogradTower::new(vb.pp("vision_model"), config)?)
+            }
             Forward::Reference => Tower::Reference(
                 ClipVisionTransformer::new(vb.pp("vision_model"), &config.vision())?,
                 candle_nn::layer_norm(config.hidden, 1e-5, vb.pp("vision_model.post_layernorm"))?,
@@ -383,6 +390,7 @@ impl ClipVision {
     fn forward_whole(&self, pixels: &Tensor) -> Result<ClipOutput> {
         let (last_hidden, pooled) = match &self.tower {
             Tower::Fused(t) => t.forward(pixels)?,
+            Tower::Autograd(t) => t.forward(pixels)?,
             Tower::Reference(m, _) => {
                 let states = m.output_hidden_states(pixels)?;
                 // output_hidden_states: every layer's output, then the pooled class token.

@@ -1,5 +1,6 @@
 //! Image encoders. CLIP ViT-B/16's vision tower (candle) and its preprocessing.
 
+pub mod autograd_tower;
 pub mod clip;
 pub mod files;
 pub mod fused_ops;

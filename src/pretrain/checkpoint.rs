@@ -53,7 +53,9 @@ pub fn save(path: &Path, opt: &AdamW, info: &CheckpointInfo, model_config: &serd
 /// Writes the model's weights alone (what `gaussians.weights` takes), atomically.
 pub fn save_weights(path: &Path, opt: &AdamW, model_config: &serde_json::Value) -> Result<()> {
     let meta: HashMap<String, String> = [(META_MODEL_CONFIG.to_string(), serde_json::to_string(model_config)?)].into();
-    let bytes = safetensors::serialize(opt.vars.iter().map(|v| (v.name.as_str(), v.var.as_tensor())), Some(meta))
+    // The feature loss's networks train beside the model and are written by it, apart.
+    let model_vars = opt.vars.iter().filter(|v| !super::feature::owns(&v.name));
+    let bytes = safetensors::serialize(model_vars.map(|v| (v.name.as_str(), v.var.as_tensor())), Some(meta))
         .map_err(|e| anyhow!("{}: serialising the weights: {e}", path.display()))?;
     write_atomic(path, &bytes)
 }

@@ -32,6 +32,9 @@ pub struct TargetView {
     pub target: u32,
     pub view: u32,
     pub camera: SplatCamera,
+    /// The camera as the world has it (camera-to-world, OpenCV axes), for the NeRF branch.
+    pub pose: Pose,
+    pub intrinsics: Intrinsics,
     /// H × W × 3 in [0, 1].
     pub ground_truth: Vec<f32>,
     /// The analytic Gaussians' render (H × W × 3).
@@ -120,6 +123,8 @@ pub fn load(root: &Path, kinds: &[String]) -> Result<ViewSet> {
                     target: targets.value(r),
                     view: view_ids.value(r),
                     camera: SplatCamera::from_pose(&pose, &intr),
+                    pose,
+                    intrinsics: intr,
                     ground_truth,
                     analytic: list_row::<Float32Type>(rgb, r, "rgb", &part, at, px * 3)?,
                 });

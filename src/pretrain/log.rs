@@ -25,6 +25,8 @@ pub struct StepRow {
     pub ssim: f64,
     /// Mean PSNR of the batch's rendered views (dB).
     pub psnr: f64,
+    /// Mean L2^f of the batch (0 without the feature loss).
+    pub feature: f64,
     pub lr: f64,
     /// Global gradient norm before clipping.
     pub grad_norm: f64,
@@ -76,6 +78,7 @@ pub fn write_steps(path: &Path, rows: &[StepRow]) -> Result<()> {
             ("l2", f64s(rows, |r| r.l2)),
             ("ssim", f64s(rows, |r| r.ssim)),
             ("psnr", f64s(rows, |r| r.psnr)),
+            ("feature", f64s(rows, |r| r.feature)),
             ("lr", f64s(rows, |r| r.lr)),
             ("grad_norm", f64s(rows, |r| r.grad_norm)),
             ("wall_s", f64s(rows, |r| r.wall_s)),
@@ -131,6 +134,8 @@ pub fn read_steps(path: &Path) -> Result<Vec<StepRow>> {
     let f = |n: &str| take(path, &floats, n);
     let (loss, l1, l2, ssim, psnr, lr, gn, wall) =
         (f("loss")?, f("l1")?, f("l2")?, f("ssim")?, f("psnr")?, f("lr")?, f("grad_norm")?, f("wall_s")?);
+    // Logs of runs before the feature loss have no such column.
+    let feature = f("feature").unwrap_or_else(|_| vec![0.0; step.len()]);
     Ok((0..step.len())
         .map(|i| StepRow {
             step: step[i],
@@ -139,6 +144,7 @@ pub fn read_steps(path: &Path) -> Result<Vec<StepRow>> {
             l2: l2[i],
             ssim: ssim[i],
             psnr: psnr[i],
+            feature: feature[i],
             lr: lr[i],
             grad_norm: gn[i],
             wall_s: wall[i],

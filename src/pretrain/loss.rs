@@ -18,12 +18,17 @@ pub struct LossWeights {
     pub l1: f64,
     pub l2: f64,
     pub ssim: f64,
+    /// λf of the feature loss L2^f (`pretrain::feature`); the paper's full loss has 1. It
+    /// needs the encode and targets stages and trains the fusion networks and the NeRF
+    /// branch of `[fuse]` too; 0 (the default) trains the Gaussian branch on images alone.
+    pub feature: f64,
 }
 
 impl Default for LossWeights {
-    /// The paper's unweighted sum, L1 + L2 + L_ssim (supp. Eq. "L_pretrain").
+    /// The paper's image terms unweighted, L1 + L2 + L_ssim (supp. Eq. "L_pretrain"), and no
+    /// feature term (see `feature`).
     fn default() -> Self {
-        LossWeights { l1: 1.0, l2: 1.0, ssim: 1.0 }
+        LossWeights { l1: 1.0, l2: 1.0, ssim: 1.0, feature: 0.0 }
     }
 }
 

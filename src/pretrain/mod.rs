@@ -11,6 +11,7 @@
 
 pub mod checkpoint;
 pub mod data;
+pub mod feature;
 pub mod log;
 pub mod loss;
 pub mod optim;
@@ -123,6 +124,9 @@ pub fn run(cfg: &PipelineConfig, root: &Path, stop_after: Option<u64>) -> Result
     if cfg.render.random_targets == 0 && p.train.target_kinds.iter().any(|k| k == "random") {
         bail!("pretrain trains on random target views: set render.random_targets (1 to 3) in the pipeline");
     }
+    if p.train.loss.feature > 0.0 {
+        check_feature_settings(cfg)?;
+    }
     let (held_cfg, held_root) = held_out_config(cfg, root)?;
     let model = TrainableModel::new(&p.model, &p.init)?;
     let opts = RunOptions::default();
@@ -141,6 +145,79 @@ pub fn run(cfg: &PipelineConfig, root: &Path, stop_after: Option<u64>) -> Result
     let splat = crate::render::splat::SplatSettings { alpha_max: cfg.render.alpha_max, ..Default::default() };
     let files = RunFiles { dir: root.join("pretrain") };
     // A checkpoint records everything that shapes the trajectory.
-    let settings_json = serde_json::json!({ "train": p.train, "init": p.init, "held_out_seed": p.held_out_seed });
-    train::train(&model, &train_set, Some(&held), &p.train, &splat, &files, &settings_json, stop_after)
+    let mut settings_json = serde_json::json!({ "train": p.train, "init": p.init, "held_out_seed": p.held_out_seed });
+    let feature = if p.train.loss.feature > 0.0 {
+        settings_json["fuse"] = serde_json::to_value(&cfg.fuse)?;
+        settings_json["encoder"] = cfg.encoder.manifest_config();
+        Some(feature_loss(cfg, root, &train_set)?)
+    } else {
+        None
+    };
+    train::train_with(
+        &model,
+        feature.as_ref(),
+        &train_set,
+        Some(&held),
+        &p.train,
+        &splat,
+        &files,
+        &settings_json,
+        stop_after,
+    )
+}
+
+/// What the feature loss needs of the pipeline, checked before anything runs.
+fn check_feature_settings(cfg: &PipelineConfig) -> Result<()> {
+    cfg.fuse.check(cfg)?;
+    for needed in ["encode", "targets"] {
+        if !cfg.pipeline.stages.iter().any(|s| s.as_str() == needed) {
+            bail!("pretrain.train.loss.feature needs the {needed} stage in pipeline.stages (M and the CLIP targets)");
+        }
+    }
+    if cfg.fuse.fusion.output != cfg.encoder.model.projection {
+        bail!(
+            "pretrain.train.loss.feature: the view representation (fuse.fusion.output = {}) is compared with CLIP \
+             targets of encoder.model.projection = {} values: make them equal",
+            cfg.fuse.fusion.output,
+            cfg.encoder.model.projection
+        );
+    }
+    Ok(())
+}
+
+/// The feature loss of a run: CLIP (frozen; the differentiable forward), the fusion
+/// networks and the NeRF branch of `[fuse]` (their weights as the starting point), and the
+/// training set's feature clouds and CLIP targets.
+pub fn feature_loss(cfg: &PipelineConfig, root: &Path, set: &data::ViewSet) -> Result<feature::FeatureLoss> {
+    use anyhow::Context;
+    let p = &cfg.pretrain;
+    let f = &cfg.fuse;
+    check_feature_settings(cfg)?;
+    let clip = crate::encoder::clip::ClipVision::load_with(
+        &cfg.encoder.resolved_weights()?,
+        &cfg.encoder.model,
+        crate::encoder::clip::Forward::Autograd,
+    )?;
+    let inputs = crate::fusion::FusionInputs {
+        image_hidden: cfg.encoder.model.hidden,
+        feature_channels: cfg.encoder.feature_size(),
+        nerf_embedding: f.volume.network.embedding,
+    };
+    let fusion = match crate::encoder::Weights::parse(&f.weights)? {
+        crate::encoder::Weights::Random(seed) => crate::fusion::FusionNet::random(&f.fusion, inputs, seed, DType::F32)?,
+        crate::encoder::Weights::File(w) => crate::fusion::FusionNet::load(&w, &f.fusion, inputs, DType::F32)
+            .with_context(|| format!("fuse.weights: {}", w.display()))?,
+    };
+    let volume = crate::render::volume::VolumeRenderer::new(&f.volume).context("fuse.volume.weights")?.net;
+    let data = feature::load(root, set, &f.volume, f.descriptor_neighbours)?;
+    feature::FeatureLoss::new(
+        clip,
+        &fusion,
+        &volume,
+        &f.volume,
+        p.train.branches,
+        p.train.loss.feature,
+        f.fusion.feature_size,
+        data,
+    )
 }

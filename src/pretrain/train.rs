@@ -13,6 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use super::checkpoint::{self, CheckpointInfo};
 use super::data::{StepScene, ViewSet};
+use super::feature::FeatureLoss;
 use super::log::{self, StepRow, ValidationRow};
 use super::loss::{image_loss, LossWeights};
 use super::optim::{AdamW, ParamsAdamW};
@@ -52,6 +53,9 @@ pub struct TrainSettings {
     /// Which kinds of `renders` views are targets: "random" (unvisited candidates at a
     /// random heading, supp. B.2), "candidate", "holdout".
     pub target_kinds: Vec<String>,
+    /// Which branches make the view representation of the feature loss (the ablations):
+    /// united, image (3DGS only) or feature (NeRF only). Used when `loss.feature` > 0.
+    pub branches: crate::fusion::Branches,
 }
 
 impl Default for TrainSettings {
@@ -67,6 +71,7 @@ impl Default for TrainSettings {
             validate_every: 50,
             seed: 0,
             target_kinds: vec!["random".to_string()],
+            branches: crate::fusion::Branches::United,
         }
     }
 }
@@ -165,12 +170,35 @@ pub fn train(
     settings_json: &serde_json::Value,
     stop_after: Option<u64>,
 ) -> Result<TrainOutcome> {
+    train_with(model, None, train, held_out, settings, splat, files, settings_json, stop_after)
+}
+
+/// [`train`] with the feature loss L2^f (its data must be `train`'s).
+#[allow(clippy::too_many_arguments)]
+pub fn train_with(
+    model: &dyn GaussianRegressor,
+    feature: Option<&FeatureLoss>,
+    train: &ViewSet,
+    held_out: Option<&ViewSet>,
+    settings: &TrainSettings,
+    splat: &SplatSettings,
+    files: &RunFiles,
+    settings_json: &serde_json::Value,
+    stop_after: Option<u64>,
+) -> Result<TrainOutcome> {
     std::fs::create_dir_all(&files.dir).with_context(|| format!("creating {}", files.dir.display()))?;
     if settings.batch == 0 || settings.steps == 0 {
         bail!("pretrain: steps and batch must be at least 1");
     }
     let params = ParamsAdamW { lr: settings.lr, weight_decay: settings.weight_decay, ..Default::default() };
-    let mut opt = AdamW::new(model.named_vars(), params)?;
+    let mut vars = model.named_vars();
+    if let Some(f) = feature {
+        if f.data.views.len() != train.views.len() {
+            bail!("pretrain: the feature loss's data is not the training set's");
+        }
+        vars.extend(f.vars.iter().cloned());
+    }
+    let mut opt = AdamW::new(vars, params)?;
     let config = model.config_json();
     let mut wall = 0.0;
     let mut rows: Vec<StepRow> = Vec::new();
@@ -217,7 +245,7 @@ pub fn train(
         let t0 = Instant::now();
         let picked = batch_views(settings.seed, step, train.views.len(), settings.batch);
         let mut total: Option<Tensor> = None;
-        let (mut l1, mut l2, mut ss, mut psnr) = (0.0, 0.0, 0.0, 0.0);
+        let (mut l1, mut l2, mut ss, mut psnr, mut fl) = (0.0, 0.0, 0.0, 0.0, 0.0);
         for &i in &picked {
             let v = &train.views[i];
             let (xyz, rgb) = scene_tensors(&train.scenes[v.scene])?;
@@ -231,9 +259,15 @@ pub fn train(
             l2 += loss.l2;
             ss += loss.ssim;
             psnr += 10.0 * (1.0 / loss.l2.max(1e-10)).log10();
+            let mut view_total = loss.total;
+            if let Some(f) = feature {
+                let lf = f.view_loss(&packed, v.scene, i, &v.camera, splat)?;
+                fl += lf.to_scalar::<f32>()? as f64;
+                view_total = (view_total + (lf * f.weight)?)?;
+            }
             total = Some(match total {
-                Some(t) => (t + loss.total)?,
-                None => loss.total,
+                Some(t) => (t + view_total)?,
+                None => view_total,
             });
         }
         let k = picked.len() as f64;
@@ -252,6 +286,7 @@ pub fn train(
             l2: l2 / k,
             ssim: ss / k,
             psnr: psnr / k,
+            feature: fl / k,
             lr: settings.lr,
             grad_norm,
             wall_s: wall,
@@ -270,6 +305,9 @@ pub fn train(
     progress.finish();
     if end == settings.steps {
         checkpoint::save_weights(&files.weights(), &opt, &config)?;
+        if let Some(f) = feature {
+            f.save(&files.dir)?;
+        }
     }
     Ok(TrainOutcome { steps_done: end, resumed_from, last_validation: validations.last().cloned() })
 }

@@ -81,6 +81,10 @@ pub struct FuseConfig {
     pub views: u32,
     /// Also write the per-view representations (`view_embeddings`, views × width per row).
     pub keep_views: bool,
+    /// Side of the splatted image I_g in pixels; CLIP's preprocessing resizes it to the
+    /// encoder's input as it resizes any image. 0: the encoder's input size (224), no resize.
+    /// Splatting 12 views per candidate is most of the 3DGS branch's time: 112 is 4× cheaper.
+    pub image_size: u32,
     /// Nearest points of M_t averaged into a feature Gaussian's descriptor.
     pub descriptor_neighbours: usize,
     /// Candidates fused together (memory: each holds `views` images, feature maps and ray grids).
@@ -98,6 +102,7 @@ impl Default for FuseConfig {
             seed: 0,
             views: 12,
             keep_views: false,
+            image_size: 0,
             descriptor_neighbours: 3,
             batch_candidates: 4,
             fusion: FusionConfig::default(),
@@ -114,6 +119,9 @@ impl FuseConfig {
         }
         if self.descriptor_neighbours == 0 {
             bail!("fuse.descriptor_neighbours must be at least 1");
+        }
+        if self.image_size == 1 {
+            bail!("fuse.image_size must be 0 (the encoder's input size) or at least 2 pixels");
         }
         if self.batch_candidates == 0 {
             bail!("fuse.batch_candidates must be at least 1");
@@ -241,6 +249,7 @@ impl Stage for FuseStage {
         let mut episode: Option<(String, crate::dataset::feature_cloud::EpisodeCloud)> = None;
         let (mut rows_done, mut views_done) = (0u64, 0u64);
         for_each_step(g_path, "gaussians", |id, step, batch| {
+            let started = std::time::Instant::now();
             let g = super::render::step_gaussians(batch, g_path, learned.as_ref(), id, step)?;
             let sc = contexts.get(&(id.to_string(), step)).ok_or_else(|| {
                 anyhow!(
@@ -267,10 +276,16 @@ impl Stage for FuseStage {
             let mut rows = Rows::default();
             let teacher = Teacher::new(world, sc, *goal)?;
             let headings = future_headings(f, sc);
+            // The feature Gaussians of the step, once for all its candidates.
+            let fg = if f.uses_splat() {
+                feature_gaussians(&g, &m, f.descriptor_neighbours, f.volume.query_radius)
+            } else {
+                Gaussians::default()
+            };
             for first in (0..sc.candidates.len()).step_by(f.batch_candidates) {
                 let ks: Vec<usize> = (first..(first + f.batch_candidates).min(sc.candidates.len())).collect();
                 let fused = fuser
-                    .fuse(&g, &m, sc, &ks, &headings)
+                    .fuse(&g, &fg, &m, sc, &ks, &headings)
                     .map_err(|e| anyhow!("{}: episode {id} step {step}: {e:#}", g_path.display()))?;
                 views_done += (ks.len() * f.views as usize) as u64;
                 for (j, &k) in ks.iter().enumerate() {
@@ -296,6 +311,14 @@ impl Stage for FuseStage {
                     });
                 }
             }
+            // For growth measurements (RUST_LOG=unitedvln::stages::fuse=debug).
+            tracing::debug!(
+                "fuse: episode {id} step {step}: {} candidates, {} Gaussians, {} points of M_t, {:.2} s",
+                rows.len(),
+                g.len(),
+                m.len(),
+                started.elapsed().as_secs_f64()
+            );
             rows_done += rows.len() as u64;
             if !rows.is_empty() {
                 writer.write(&rows.finish(writer.schema())?)?;
@@ -423,7 +446,16 @@ struct Fuser<'a> {
 impl Fuser<'_> {
     /// The future nodes of candidates `ks` of a step: their panoramas rendered, united per
     /// view, averaged and projected.
-    fn fuse(&self, g: &Gaussians, m: &FeatureCloud, sc: &StepContext, ks: &[usize], headings: &[f64]) -> Result<Fused> {
+    #[allow(clippy::too_many_arguments)]
+    fn fuse(
+        &self,
+        g: &Gaussians,
+        fg: &Gaussians,
+        m: &FeatureCloud,
+        sc: &StepContext,
+        ks: &[usize],
+        headings: &[f64],
+    ) -> Result<Fused> {
         let f = &self.cfg.fuse;
         let hfov = self.cfg.camera.hfov_deg;
         let rig = Rig { views: f.views, ..self.cfg.rig() };
@@ -434,23 +466,24 @@ impl Fuser<'_> {
             .collect();
         let device = &self.enc.device;
         let (tokens, maps) = if f.uses_splat() {
-            // φg1's input: I_g at the encoder's input size, through CLIP's preprocessing.
-            let image = self.cfg.encoder.model.image as u32;
+            // φg1's input: I_g, through CLIP's preprocessing (which resizes it to the encoder's
+            // input size unless it is that size already).
+            let clip_side = self.cfg.encoder.model.image;
+            let image = if f.image_size == 0 { clip_side as u32 } else { f.image_size };
             let intr = Intrinsics::from_hfov(image, image, hfov);
             let cams: Vec<SplatCamera> = poses.iter().map(|p| SplatCamera::from_pose(p, &intr)).collect();
-            let mut pixels = Vec::with_capacity(cams.len() * 3 * (image * image) as usize);
+            let mut pixels = Vec::with_capacity(cams.len() * 3 * clip_side * clip_side);
             for img in self.splatter.render_views(g, &cams, &self.settings)? {
                 let rgb: Vec<u8> = img.colour.iter().map(|&c| (c.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
-                pixels.extend(clip_preprocess(&rgb, image as usize, image as usize, image as usize));
+                pixels.extend(clip_preprocess(&rgb, image as usize, image as usize, clip_side));
             }
             let tokens = self.enc.forward(&self.enc.batch(pixels, cams.len())?)?.last_hidden;
             // F_g: the feature Gaussians splatted at the fusion's feature-map size.
             let side = f.fusion.feature_size as u32;
-            let fg = feature_gaussians(g, m, f.descriptor_neighbours, f.volume.query_radius);
             let intr = Intrinsics::from_hfov(side, side, hfov);
             let cams: Vec<SplatCamera> = poses.iter().map(|p| SplatCamera::from_pose(p, &intr)).collect();
             let mut maps = Vec::with_capacity(cams.len() * fg.channels * (side * side) as usize);
-            for img in self.splatter.render_views(&fg, &cams, &self.settings)? {
+            for img in self.splatter.render_views(fg, &cams, &self.settings)? {
                 maps.extend(img.colour);
             }
             // H × W × D per view → D × H × W (channels first, as the patch embedding takes it).
@@ -463,9 +496,15 @@ impl Fuser<'_> {
         };
         let nerf = match self.volume {
             Some(v) => {
+                // One panorama at a time: a panorama's samples and neighbours are what memory
+                // holds (about 0.4 GiB at the defaults), not the batch's.
                 let intr = self.cfg.intrinsics();
-                let cams: Vec<(Pose, Intrinsics)> = poses.iter().map(|p| (*p, intr)).collect();
-                Some(v.render(m, &cams)?.embeddings.to_device(device)?)
+                let mut parts = Vec::with_capacity(ks.len());
+                for cams in poses.chunks(f.views as usize) {
+                    let cams: Vec<(Pose, Intrinsics)> = cams.iter().map(|p| (*p, intr)).collect();
+                    parts.push(v.render(m, &cams)?.embeddings.to_device(device)?);
+                }
+                Some(Tensor::cat(&parts, 0)?)
             }
             None => None,
         };
@@ -478,13 +517,15 @@ impl Fuser<'_> {
     }
 }
 
-/// Feature Gaussians: `g`'s geometry with a descriptor from M (see the module doc).
-pub fn feature_gaussians(g: &Gaussians, m: &FeatureCloud, neighbours: usize, radius: f64) -> Gaussians {
+/// Descriptors of feature Gaussians at `means` (row-major N × M's width): the
+/// inverse-distance-weighted mean feature of the `neighbours` nearest points of M within
+/// `radius`, zero where none is that close (see the module doc).
+pub fn descriptors(means: &[[f32; 3]], m: &FeatureCloud, neighbours: usize, radius: f64) -> Vec<f32> {
     use rayon::prelude::*;
     let index = CloudIndex::new(m);
     let d = m.width;
-    let mut features = vec![0f32; g.len() * d];
-    features.par_chunks_mut(d.max(1)).zip(&g.means).for_each(|(out, mean)| {
+    let mut features = vec![0f32; means.len() * d];
+    features.par_chunks_mut(d.max(1)).zip(means).for_each(|(out, mean)| {
         let p = mean.map(|x| x as f64);
         let near = index.nearest_within(&p, neighbours, radius);
         let w: Vec<f64> =
@@ -498,13 +539,18 @@ pub fn feature_gaussians(g: &Gaussians, m: &FeatureCloud, neighbours: usize, rad
             }
         }
     });
+    features
+}
+
+/// Feature Gaussians: `g`'s geometry carrying [`descriptors`] from M.
+pub fn feature_gaussians(g: &Gaussians, m: &FeatureCloud, neighbours: usize, radius: f64) -> Gaussians {
     Gaussians {
         means: g.means.clone(),
         quats: g.quats.clone(),
         scales: g.scales.clone(),
         opacities: g.opacities.clone(),
-        features,
-        channels: d,
+        features: descriptors(&g.means, m, neighbours, radius),
+        channels: m.width,
     }
 }
 
