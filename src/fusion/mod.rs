@@ -127,20 +127,18 @@ impl Default for FusionConfig {
 
 impl FusionConfig {
     pub fn check(&self) -> Result<()> {
-        let positive = [
-            ("feature_size", self.feature_size),
-            ("patch", self.patch),
-            ("width", self.width),
-            ("heads", self.heads),
-            ("mlp", self.mlp),
-            ("attention_heads", self.attention_heads),
-            ("output", self.output),
-        ];
-        for (name, v) in positive {
-            if v == 0 {
-                bail!("fuse.fusion.{name} must be at least 1");
-            }
-        }
+        crate::pipeline::config::at_least_one(
+            "fuse.fusion",
+            &[
+                ("feature_size", self.feature_size),
+                ("patch", self.patch),
+                ("width", self.width),
+                ("heads", self.heads),
+                ("mlp", self.mlp),
+                ("attention_heads", self.attention_heads),
+                ("output", self.output),
+            ],
+        )?;
         if !self.feature_size.is_multiple_of(self.patch) {
             bail!(
                 "fuse.fusion.feature_size {} is not a multiple of fuse.fusion.patch {}",

@@ -9,6 +9,15 @@ use serde::{Deserialize, Serialize};
 use crate::geometry::Intrinsics;
 use crate::sim::{EpisodeParams, HouseParams, Rig};
 
+/// Network sizes and counts that must be at least 1: the first that is 0 is an error naming
+/// it as `section.name`.
+pub fn at_least_one(section: &str, values: &[(&str, usize)]) -> Result<()> {
+    match values.iter().find(|(_, v)| *v == 0) {
+        Some((name, _)) => bail!("{section}.{name} must be at least 1"),
+        None => Ok(()),
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum StageName {

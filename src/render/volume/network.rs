@@ -89,21 +89,19 @@ enum Init {
 
 impl VolumeNetConfig {
     pub fn check(&self) -> Result<()> {
-        let positive = [
-            ("feature", self.feature),
-            ("width", self.width),
-            ("radiance_hidden", self.radiance_hidden),
-            ("radiance_layers", self.radiance_layers),
-            ("density_hidden", self.density_hidden),
-            ("view_heads", self.view_heads),
-            ("view_mlp", self.view_mlp),
-            ("embedding", self.embedding),
-        ];
-        for (name, v) in positive {
-            if v == 0 {
-                bail!("fuse.volume.network.{name} must be at least 1");
-            }
-        }
+        crate::pipeline::config::at_least_one(
+            "fuse.volume.network",
+            &[
+                ("feature", self.feature),
+                ("width", self.width),
+                ("radiance_hidden", self.radiance_hidden),
+                ("radiance_layers", self.radiance_layers),
+                ("density_hidden", self.density_hidden),
+                ("view_heads", self.view_heads),
+                ("view_mlp", self.view_mlp),
+                ("embedding", self.embedding),
+            ],
+        )?;
         if self.width % self.view_heads != 0 {
             bail!("fuse.volume.network: width {} is not a multiple of view_heads {}", self.width, self.view_heads);
         }
