@@ -225,6 +225,7 @@ fn the_step_log_round_trips() {
             l2: 0.01,
             ssim: 0.5 + 0.01 * i as f64,
             psnr: 20.0 + i as f64,
+            feature: 0.25 * i as f64,
             lr: 1e-4,
             grad_norm: 3.0,
             wall_s: 0.5 * i as f64,
