@@ -177,6 +177,17 @@ pub enum Branches {
     United,
 }
 
+impl Branches {
+    /// The setting's word (`fuse.branches`).
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Branches::Image => "image",
+            Branches::Feature => "feature",
+            Branches::United => "united",
+        }
+    }
+}
+
 /// The sizes the caller's other networks fix.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -256,7 +267,7 @@ fn specs(config: &FusionConfig, inputs: FusionInputs) -> Vec<(String, Vec<usize>
 fn check_dtype(dtype: DType) -> Result<()> {
     match dtype {
         DType::F32 | DType::F64 => Ok(()),
-        other => bail!("the fusion network runs in f32 or f64, not {other:?}"),
+        other => bail!("the fusion network runs in f32 or f64, not {}", other.as_str()),
     }
 }
 
@@ -465,7 +476,8 @@ impl FusionNet {
         branches: Branches,
     ) -> Result<Tensor> {
         let needed = |t: Option<&Tensor>, name: &str| -> Result<Tensor> {
-            t.cloned().ok_or_else(|| anyhow!("fusion views: branches {branches:?} need {name}, none was given"))
+            t.cloned()
+                .ok_or_else(|| anyhow!("fusion views: branches = {} needs {name}, none was given", branches.as_str()))
         };
         let image = |views: Option<usize>| -> Result<Tensor> {
             let tokens = needed(image_tokens, "image_tokens")?;
@@ -511,7 +523,7 @@ impl FusionNet {
             bail!("fusion: {name} has shape {}, wanted ({})", shape_text(dims), wanted.join(", "));
         }
         if t.dtype() != self.dtype() {
-            bail!("fusion: {name} is {:?}, the network is {:?}", t.dtype(), self.dtype());
+            bail!("fusion: {name} is {}, the network is {}", t.dtype().as_str(), self.dtype().as_str());
         }
         Ok(dims[0])
     }
