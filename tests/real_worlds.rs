@@ -78,8 +78,13 @@ fn prepare(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
 fn an_exported_house_with_an_r2r_ce_episode_gives_the_simulators_trajectories_and_the_whole_chain() {
     let dir = tempfile::tempdir().unwrap();
     let (sim_root, scenes, file) = prepare(dir.path());
-    let all = r#""episodes", "simulate", "project", "encode", "stq", "gaussians", "render", "quality", "targets""#;
-    let p = common::write_pipeline(dir.path(), "mesh.toml", &mesh_toml(all, &scenes, &file, ""));
+    let all =
+        r#""episodes", "simulate", "project", "encode", "stq", "gaussians", "render", "quality", "targets", "fuse""#;
+    // fuse with the tiny fuse pipeline's networks, I_g splatted at 32².
+    let tiny_fuse = include_str!("../data_samples/tiny_fuse.toml");
+    let fuse = tiny_fuse[tiny_fuse.find("[fuse]").unwrap()..].replace("[fuse]\n", "[fuse]\nimage_size = 32\n");
+    let toml = format!("{}\n{fuse}", mesh_toml(all, &scenes, &file, ""));
+    let p = common::write_pipeline(dir.path(), "mesh.toml", &toml);
     let root = dir.path().join("mesh");
     common::ok(&common::unitedvln(&["run", p.to_str().unwrap(), "--out", root.to_str().unwrap()]));
 
@@ -137,6 +142,31 @@ fn an_exported_house_with_an_r2r_ce_episode_gives_the_simulators_trajectories_an
     let quality = part_path(&root, "quality", 0, 1);
     let rows: usize = read_part(&quality, spec("quality").unwrap()).unwrap().iter().map(|b| b.num_rows()).sum();
     assert!(rows > 0, "quality rows for the mesh world's renders");
+    // Future nodes on the mesh world: a row per candidate, geodesics on its cast nav grid.
+    let steps = unitedvln::dataset::trajectories::read_step_context(&part_path(&root, "trajectories", 0, 1)).unwrap();
+    let nodes = read_part(&part_path(&root, "future_nodes", 0, 1), spec("future_nodes").unwrap()).unwrap();
+    let candidates: usize = steps.iter().map(|s| s.candidates.len()).sum();
+    assert_eq!(nodes.iter().map(|b| b.num_rows()).sum::<usize>(), candidates);
+    // Per step: how many candidates reach the goal, how many are the teacher.
+    let mut per_step: std::collections::BTreeMap<u32, (usize, usize)> = Default::default();
+    for b in &nodes {
+        let step = b.column_by_name("step").unwrap().as_any().downcast_ref::<arrow::array::UInt32Array>().unwrap();
+        let goal = b.column_by_name("goal_distance").unwrap();
+        let t = b.column_by_name("teacher").unwrap().as_any().downcast_ref::<arrow::array::BooleanArray>().unwrap();
+        for r in 0..b.num_rows() {
+            let e = per_step.entry(step.value(r)).or_default();
+            e.0 += goal.is_valid(r) as usize;
+            e.1 += t.value(r) as usize;
+        }
+    }
+    let reachable: usize = per_step.values().map(|e| e.0).sum();
+    assert!(
+        reachable * 2 >= candidates,
+        "{reachable} of {candidates} candidates reach the goal on the mesh's nav grid"
+    );
+    for (step, (reach, teachers)) in per_step {
+        assert_eq!(teachers, (reach > 0) as usize, "step {step}: one teacher where a candidate reaches the goal");
+    }
     common::ok(&common::unitedvln(&["verify", root.to_str().unwrap()]));
 }
 
