@@ -251,13 +251,7 @@ impl Stage for FuseStage {
         for_each_step(g_path, "gaussians", |id, step, batch| {
             let started = std::time::Instant::now();
             let g = super::render::step_gaussians(batch, g_path, learned.as_ref(), id, step)?;
-            let sc = contexts.get(&(id.to_string(), step)).ok_or_else(|| {
-                anyhow!(
-                    "{}: episode {id} step {step} has Gaussians but no step in {}",
-                    g_path.display(),
-                    traj_path.display()
-                )
-            })?;
+            let sc = super::render::step_context(&contexts, id, step, g_path, traj_path)?;
             if episode.as_ref().is_none_or(|(e, _)| e != id) {
                 episode = Some((id.to_string(), clouds.episode(id)?));
             }

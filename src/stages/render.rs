@@ -188,6 +188,20 @@ pub fn step_gaussians(
     Ok(g)
 }
 
+/// The `trajectories` context of a step that has Gaussians; its absence is an error naming
+/// both parts.
+pub fn step_context<'a>(
+    contexts: &'a BTreeMap<(String, u32), StepContext>,
+    id: &str,
+    step: u32,
+    g_path: &std::path::Path,
+    traj_path: &std::path::Path,
+) -> Result<&'a StepContext> {
+    contexts.get(&(id.to_string(), step)).ok_or_else(|| {
+        anyhow!("{}: episode {id} step {step} has Gaussians but no step in {}", g_path.display(), traj_path.display())
+    })
+}
+
 /// What one step's targets are rendered with.
 struct TargetBatch<'a> {
     cfg: &'a PipelineConfig,
@@ -301,13 +315,7 @@ impl Stage for RenderStage {
         };
         for_each_step(g_path, "gaussians", |id, step, batch| {
             let g = step_gaussians(batch, g_path, learned.as_ref(), id, step)?;
-            let sc = contexts.get(&(id.to_string(), step)).ok_or_else(|| {
-                anyhow!(
-                    "{}: episode {id} step {step} has Gaussians but no step in {}",
-                    g_path.display(),
-                    traj_path.display()
-                )
-            })?;
+            let sc = step_context(&contexts, id, step, g_path, traj_path)?;
             let world = worlds
                 .get(&sc.scene_id)
                 .map_err(|e| anyhow!("{}: episode {id}: ground truth: {e:#}", traj_path.display()))?;
