@@ -48,18 +48,7 @@ impl FeatureCloud {
     /// `step`, in file order. Rows with a non-finite position, direction or feature, or a
     /// scale that is not positive, are errors naming the file and row.
     pub fn read_episode(part: &Path, episode: &str, step: u32) -> Result<FeatureCloud> {
-        let mut cloud = FeatureCloud::default();
-        let mut row = 0usize;
-        for batch in open_cloud_part(part)? {
-            let batch = batch?;
-            let rows = CloudRows::new(&batch, part)?;
-            for r in 0..batch.num_rows() {
-                if rows.ids.value(r) == episode && rows.steps.value(r) <= step {
-                    rows.push_checked(&mut cloud, r, row + r, part)?;
-                }
-            }
-            row += batch.num_rows();
-        }
+        let cloud = FeatureCloudEpisodes::open(part)?.episode(episode)?.at_step(step);
         if cloud.is_empty() {
             bail!("{}: no feature-cloud rows of episode {episode} at or before step {step}", part.display());
         }
@@ -138,12 +127,21 @@ impl EpisodeCloud {
     /// M_t: the points of steps ≤ `step`, in file order.
     pub fn at_step(&self, step: u32) -> FeatureCloud {
         let mut out = FeatureCloud { width: self.cloud.width, ..FeatureCloud::default() };
-        for (i, &s) in self.steps.iter().enumerate() {
-            if s <= step {
-                out.push(self.cloud.xyz[i], self.cloud.theta[i], self.cloud.scale[i], self.cloud.feature(i));
-            }
-        }
+        self.grow_to(&mut out, step);
         out
+    }
+
+    /// Grows `m`, M_t of an earlier step t (or empty), into M_step by appending the points of
+    /// steps t < s ≤ `step`: what a stage walking the steps in order does instead of copying
+    /// all of M at every step. The rows are sorted by step (the schema's sort key), so the
+    /// points are in file order, as [`EpisodeCloud::at_step`] gives them.
+    pub fn grow_to(&self, m: &mut FeatureCloud, step: u32) {
+        for i in m.len()..self.steps.len() {
+            if self.steps[i] > step {
+                break;
+            }
+            m.push(self.cloud.xyz[i], self.cloud.theta[i], self.cloud.scale[i], self.cloud.feature(i));
+        }
     }
 }
 
@@ -202,8 +200,17 @@ impl FeatureCloudEpisodes {
                 r += 1;
             }
             while r < batch.num_rows() && rows.ids.value(r) == episode {
+                let step = rows.steps.value(r);
+                if out.steps.last().is_some_and(|&s| step < s) {
+                    // M_t is a prefix of the episode's rows (EpisodeCloud::grow_to).
+                    bail!(
+                        "{}: row {}: rows are not sorted by step within episode {episode}",
+                        self.part.display(),
+                        first + r
+                    );
+                }
                 rows.push_checked(&mut out.cloud, r, first + r, &self.part)?;
-                out.steps.push(rows.steps.value(r));
+                out.steps.push(step);
                 r += 1;
             }
             if r < batch.num_rows() {

@@ -193,18 +193,22 @@ pub fn load(root: &Path, set: &ViewSet, volume: &VolumeSettings, descriptor_neig
             }
         }
     }
-    let mut scenes = Vec::with_capacity(set.scenes.len());
-    for s in &set.scenes {
-        let cloud = clouds
-            .get(&s.episode_id)
-            .ok_or_else(|| {
+    let step_clouds: Vec<FeatureCloud> = set
+        .scenes
+        .iter()
+        .map(|s| {
+            let c = clouds.get(&s.episode_id).ok_or_else(|| {
                 anyhow!("{}: no feature-cloud rows of episode {}", root.join("feature_cloud").display(), s.episode_id)
-            })?
-            .at_step(s.step);
-        let d = cloud.width;
-        let desc = crate::stages::fuse::descriptors(&s.means, &cloud, descriptor_neighbours, volume.query_radius);
-        let descriptors = Tensor::from_vec(desc, (s.means.len(), d), &Device::Cpu)?;
-        scenes.push(FeatureScene { cloud, descriptors });
+            })?;
+            Ok(c.at_step(s.step))
+        })
+        .collect::<Result<_>>()?;
+    // One KD-tree per step, for its descriptors and every view's samples.
+    let indexes: Vec<CloudIndex> = step_clouds.iter().map(CloudIndex::new).collect();
+    let mut descriptors = Vec::with_capacity(set.scenes.len());
+    for (s, index) in set.scenes.iter().zip(&indexes) {
+        let desc = crate::stages::fuse::descriptors(&s.means, index, descriptor_neighbours, volume.query_radius);
+        descriptors.push(Tensor::from_vec(desc, (s.means.len(), index.cloud.width), &Device::Cpu)?);
     }
     // The CLIP targets, keyed as renders are.
     let mut targets: BTreeMap<(String, u32, u32, u32), Vec<f32>> = BTreeMap::new();
@@ -242,8 +246,14 @@ pub fn load(root: &Path, set: &ViewSet, volume: &VolumeSettings, descriptor_neig
         })?;
         let cam: (crate::geometry::Pose, Intrinsics) = (v.pose, v.intrinsics);
         let rays = RayGrid::new(&[cam], volume.rays);
-        let samples = sampling::sample_rays(&CloudIndex::new(&scenes[v.scene].cloud), &rays, volume);
+        let samples = sampling::sample_rays(&indexes[v.scene], &rays, volume);
         views.push(FeatureView { target, rays, samples });
     }
+    drop(indexes);
+    let scenes = step_clouds
+        .into_iter()
+        .zip(descriptors)
+        .map(|(cloud, descriptors)| FeatureScene { cloud, descriptors })
+        .collect();
     Ok(FeatureSet { scenes, views })
 }

@@ -246,16 +246,21 @@ impl Stage for FuseStage {
             splatter: &splatter,
             settings: SplatSettings { alpha_max: cfg.render.alpha_max, ..SplatSettings::default() },
         };
-        let mut episode: Option<(String, crate::dataset::feature_cloud::EpisodeCloud)> = None;
+        // The episode being fused: its whole cloud, and M_t grown in place step by step.
+        let mut episode: Option<(String, crate::dataset::feature_cloud::EpisodeCloud, FeatureCloud)> = None;
         let (mut rows_done, mut views_done) = (0u64, 0u64);
         for_each_step(g_path, "gaussians", |id, step, batch| {
             let started = std::time::Instant::now();
             let g = super::render::step_gaussians(batch, g_path, learned.as_ref(), id, step)?;
             let sc = super::render::step_context(&contexts, id, step, g_path, traj_path)?;
-            if episode.as_ref().is_none_or(|(e, _)| e != id) {
-                episode = Some((id.to_string(), clouds.episode(id)?));
+            if episode.as_ref().is_none_or(|(e, _, _)| e != id) {
+                let whole = clouds.episode(id)?;
+                let m = FeatureCloud { width: whole.cloud.width, ..FeatureCloud::default() };
+                episode = Some((id.to_string(), whole, m));
             }
-            let m = episode.as_ref().expect("just read").1.at_step(step);
+            let (_, whole, m) = episode.as_mut().expect("just read");
+            whole.grow_to(m, step);
+            let m = &*m;
             if m.is_empty() && f.branches != Branches::Image {
                 bail!("{}: no feature-cloud rows of episode {id} at or before step {step}", cloud_path.display());
             }
@@ -270,16 +275,17 @@ impl Stage for FuseStage {
             let mut rows = Rows::default();
             let teacher = Teacher::new(world, sc, *goal)?;
             let headings = future_headings(f, sc);
-            // The feature Gaussians of the step, once for all its candidates.
+            // M_t's KD-tree and the feature Gaussians, once for all the step's candidates.
+            let index = CloudIndex::new(m);
             let fg = if f.uses_splat() {
-                feature_gaussians(&g, &m, f.descriptor_neighbours, f.volume.query_radius)
+                feature_gaussians(&g, &index, f.descriptor_neighbours, f.volume.query_radius)
             } else {
                 Gaussians::default()
             };
             for first in (0..sc.candidates.len()).step_by(f.batch_candidates) {
                 let ks: Vec<usize> = (first..(first + f.batch_candidates).min(sc.candidates.len())).collect();
                 let fused = fuser
-                    .fuse(&g, &fg, &m, sc, &ks, &headings)
+                    .fuse(&g, &fg, &index, sc, &ks, &headings)
                     .map_err(|e| anyhow!("{}: episode {id} step {step}: {e:#}", g_path.display()))?;
                 views_done += (ks.len() * f.views as usize) as u64;
                 for (j, &k) in ks.iter().enumerate() {
@@ -445,7 +451,7 @@ impl Fuser<'_> {
         &self,
         g: &Gaussians,
         fg: &Gaussians,
-        m: &FeatureCloud,
+        m: &CloudIndex,
         sc: &StepContext,
         ks: &[usize],
         headings: &[f64],
@@ -496,7 +502,7 @@ impl Fuser<'_> {
                 let mut parts = Vec::with_capacity(ks.len());
                 for cams in poses.chunks(f.views as usize) {
                     let cams: Vec<(Pose, Intrinsics)> = cams.iter().map(|p| (*p, intr)).collect();
-                    parts.push(v.render(m, &cams)?.embeddings.to_device(device)?);
+                    parts.push(v.render_indexed(m, &cams)?.embeddings.to_device(device)?);
                 }
                 Some(Tensor::cat(&parts, 0)?)
             }
@@ -514,9 +520,9 @@ impl Fuser<'_> {
 /// Descriptors of feature Gaussians at `means` (row-major N × M's width): the
 /// inverse-distance-weighted mean feature of the `neighbours` nearest points of M within
 /// `radius`, zero where none is that close (see the module doc).
-pub fn descriptors(means: &[[f32; 3]], m: &FeatureCloud, neighbours: usize, radius: f64) -> Vec<f32> {
+pub fn descriptors(means: &[[f32; 3]], index: &CloudIndex, neighbours: usize, radius: f64) -> Vec<f32> {
     use rayon::prelude::*;
-    let index = CloudIndex::new(m);
+    let m = index.cloud;
     let d = m.width;
     let mut features = vec![0f32; means.len() * d];
     features.par_chunks_mut(d.max(1)).zip(means).for_each(|(out, mean)| {
@@ -537,14 +543,14 @@ pub fn descriptors(means: &[[f32; 3]], m: &FeatureCloud, neighbours: usize, radi
 }
 
 /// Feature Gaussians: `g`'s geometry carrying [`descriptors`] from M.
-pub fn feature_gaussians(g: &Gaussians, m: &FeatureCloud, neighbours: usize, radius: f64) -> Gaussians {
+pub fn feature_gaussians(g: &Gaussians, index: &CloudIndex, neighbours: usize, radius: f64) -> Gaussians {
     Gaussians {
         means: g.means.clone(),
         quats: g.quats.clone(),
         scales: g.scales.clone(),
         opacities: g.opacities.clone(),
-        features: descriptors(&g.means, m, neighbours, radius),
-        channels: m.width,
+        features: descriptors(&g.means, index, neighbours, radius),
+        channels: index.cloud.width,
     }
 }
 

@@ -144,10 +144,15 @@ impl VolumeRenderer {
 
     /// Renders the views `cameras` (camera-to-world poses and intrinsics) of `cloud`.
     pub fn render(&self, cloud: &FeatureCloud, cameras: &[(Pose, Intrinsics)]) -> Result<VolumeRender> {
+        self.render_indexed(&CloudIndex::new(cloud), cameras)
+    }
+
+    /// [`VolumeRenderer::render`] with the cloud's KD-tree already built (a caller rendering
+    /// many panoramas of one cloud builds it once).
+    pub fn render_indexed(&self, index: &CloudIndex, cameras: &[(Pose, Intrinsics)]) -> Result<VolumeRender> {
         let rays = RayGrid::new(cameras, self.settings.rays);
-        let index = CloudIndex::new(cloud);
-        let samples = sampling::sample_rays(&index, &rays, &self.settings);
-        let rendered = self.net.render_rays(cloud, &samples, &rays)?;
+        let samples = sampling::sample_rays(index, &rays, &self.settings);
+        let rendered = self.net.render_rays(index.cloud, &samples, &rays)?;
         let embeddings = self.net.embed_views(&rendered.features)?;
         Ok(VolumeRender { rays, samples, rendered, embeddings })
     }
