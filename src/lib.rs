@@ -9,6 +9,7 @@ pub mod fusion;
 pub mod gaussians;
 pub mod geometry;
 pub mod inspect;
+pub mod layers;
 pub mod metrics;
 pub mod pipeline;
 pub mod pretrain;

@@ -16,27 +16,11 @@ use candle_core::{Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 use super::clip::ClipConfig;
-
-const EPS: f64 = 1e-5;
+use crate::layers::{layer_norm, linear, quick_gelu};
 
 pub struct AutogradTower {
     config: ClipConfig,
     tensors: HashMap<String, Tensor>,
-}
-
-fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
-    let centred = x.broadcast_sub(&x.mean_keepdim(D::Minus1)?)?;
-    let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
-    centred.broadcast_div(&(var + EPS)?.sqrt()?)?.broadcast_mul(w)?.broadcast_add(b)
-}
-
-fn linear(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
-    x.broadcast_matmul(&w.t()?)?.broadcast_add(b)
-}
-
-fn quick_gelu(x: &Tensor) -> Result<Tensor> {
-    let sigmoid = ((x * -1.702)?.exp()? + 1.0)?.recip()?;
-    x * sigmoid
 }
 
 impl AutogradTower {

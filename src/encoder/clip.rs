@@ -18,6 +18,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use super::vision_tower::VisionTower;
+use crate::layers::shape_text;
 
 /// Architecture of the vision tower.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -229,10 +230,6 @@ pub fn check_weights(path: &Path, config: &ClipConfig) -> Result<()> {
 }
 
 /// (768, 3, 16, 16).
-fn shape_text(shape: &[usize]) -> String {
-    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
-    format!("({})", dims.join(", "))
-}
 
 impl ClipConfig {
     /// The vision tower's size from a Hugging Face `config.json` (CLIPModel, with

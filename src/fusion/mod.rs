@@ -74,19 +74,14 @@ use std::path::Path;
 
 use anyhow::{anyhow, bail, Context, Result};
 use candle_core::{DType, Device, Tensor, Var, D};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::gaussians::learned::shape_text;
+use crate::layers::{layer_norm, linear, quick_gelu, seeded_tensors, shape_text, Init};
 
 /// The safetensors metadata key holding the [`FusionConfig`] as JSON.
 pub const CONFIG_METADATA_KEY: &str = "unitedvln.fusion_config";
 /// The safetensors metadata key holding the [`FusionInputs`] as JSON.
 pub const INPUTS_METADATA_KEY: &str = "unitedvln.fusion_inputs";
-
-/// LayerNorm's ε (CLIP's).
-const LN_EPS: f64 = 1e-5;
 
 /// Sizes of the fusion networks (`[fuse.fusion]`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -215,15 +210,6 @@ impl FusionInputs {
     }
 }
 
-#[derive(Debug, Clone, Copy)]
-enum Init {
-    /// U(−b, b), b = 1/√fan_in (PyTorch's Linear and Conv2d default).
-    Uniform(usize),
-    Ones,
-    Zeros,
-    Normal(f64),
-}
-
 fn specs(config: &FusionConfig, inputs: FusionInputs) -> Vec<(String, Vec<usize>, Init)> {
     let (w, o, p) = (config.width, config.output, config.patch);
     let d = inputs.feature_channels;
@@ -324,23 +310,7 @@ impl FusionNet {
         config.check()?;
         inputs.check()?;
         check_dtype(dtype)?;
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let mut tensors = HashMap::new();
-        for (name, shape, init) in specs(config, inputs) {
-            let n: usize = shape.iter().product();
-            let values: Vec<f64> = (0..n)
-                .map(|_| match init {
-                    Init::Uniform(fan_in) => (2.0 * rng.random::<f64>() - 1.0) / (fan_in as f64).sqrt(),
-                    Init::Ones => 1.0,
-                    Init::Zeros => 0.0,
-                    Init::Normal(sd) => {
-                        let (u1, u2): (f64, f64) = (rng.random::<f64>().max(1e-12), rng.random());
-                        sd * (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
-                    }
-                })
-                .collect();
-            tensors.insert(name, Tensor::from_vec(values, shape, &Device::Cpu)?.to_dtype(dtype)?);
-        }
+        let tensors = seeded_tensors(specs(config, inputs), seed, dtype)?;
         Ok(FusionNet { config: config.clone(), inputs, tensors })
     }
 
@@ -530,20 +500,12 @@ impl FusionNet {
 
     /// Linear (out, in) weight and (out) bias on the last dimension of any (…, in) tensor.
     fn linear(&self, x: &Tensor, name: &str) -> Result<Tensor> {
-        let w = self.tensor(&format!("{name}.weight"));
-        let b = self.tensor(&format!("{name}.bias"));
-        Ok(x.broadcast_matmul(&w.t()?)?.broadcast_add(b)?)
+        Ok(linear(x, self.tensor(&format!("{name}.weight")), self.tensor(&format!("{name}.bias")))?)
     }
 
     /// LayerNorm over the last dimension (ε 1e-5) from differentiable ops.
     fn layer_norm(&self, x: &Tensor, name: &str) -> Result<Tensor> {
-        let mean = x.mean_keepdim(D::Minus1)?;
-        let centred = x.broadcast_sub(&mean)?;
-        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
-        let normed = centred.broadcast_div(&(var + LN_EPS)?.sqrt()?)?;
-        Ok(normed
-            .broadcast_mul(self.tensor(&format!("{name}.weight")))?
-            .broadcast_add(self.tensor(&format!("{name}.bias")))?)
+        Ok(layer_norm(x, self.tensor(&format!("{name}.weight")), self.tensor(&format!("{name}.bias")))?)
     }
 
     /// Multi-head attention of `queries` (V, Nq, W) over `keys_values` (V, Nk, W) with the
@@ -611,10 +573,4 @@ impl FusionNet {
         self.check_input("nerf", nerf, &[("V", views), ("nerf_embedding", Some(self.inputs.nerf_embedding))])?;
         self.linear(nerf, "nerf_out")
     }
-}
-
-/// quick_gelu(x) = x·σ(1.702x) (CLIP's activation), from differentiable ops.
-fn quick_gelu(x: &Tensor) -> Result<Tensor> {
-    let denominator = (x.affine(-1.702, 0.0)?.exp()? + 1.0)?;
-    Ok(x.div(&denominator)?)
 }

@@ -53,6 +53,7 @@ pub use heads::{HeadOutput, Heads, HeadsConfig};
 pub use pcd_unet::{PcdUnet, PcdUnetConfig, Plan, SaLevel};
 
 use super::{GaussianInitialiser, GaussianParams};
+pub use crate::layers::shape_text;
 
 /// The safetensors metadata key holding the model config as JSON.
 pub const CONFIG_METADATA_KEY: &str = "unitedvln.model_config";
@@ -85,10 +86,6 @@ impl ModelConfig {
 }
 
 /// "(16, 3)".
-pub fn shape_text(shape: &[usize]) -> String {
-    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
-    format!("({})", dims.join(", "))
-}
 
 /// The first setting where two configs differ, as "unet.sa[0].radius: 0.2 in the file, 0.3 wanted".
 pub fn config_difference(file: &ModelConfig, wanted: &ModelConfig) -> Option<String> {

@@ -28,8 +28,6 @@ use std::path::Path;
 
 use anyhow::{anyhow, bail, Context, Result};
 use candle_core::{DType, Device, Tensor, Var, D};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -37,6 +35,7 @@ use super::rays::RayGrid;
 use super::sampling::Samples;
 use super::sparse::SparseRows;
 use crate::dataset::feature_cloud::FeatureCloud;
+use crate::layers::{layer_norm, linear, seeded_tensors, shape_text, Init};
 
 /// Sizes of the networks (`[fuse.volume.network]`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -76,15 +75,6 @@ impl Default for VolumeNetConfig {
             embedding: 512,
         }
     }
-}
-
-#[derive(Debug, Clone, Copy)]
-enum Init {
-    /// U(−b, b), b = 1/√fan_in (PyTorch's Linear default).
-    Uniform(usize),
-    Ones,
-    Zeros,
-    Normal(f64),
 }
 
 impl VolumeNetConfig {
@@ -188,23 +178,7 @@ impl VolumeNet {
     /// [`VolumeNetConfig::tensor_shapes`]). For smoke runs and tests: the features mean nothing.
     pub fn random(config: &VolumeNetConfig, side: u32, seed: u64, dtype: DType) -> Result<VolumeNet> {
         config.check()?;
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let mut tensors = HashMap::new();
-        for (name, shape, init) in config.tensors(side) {
-            let n: usize = shape.iter().product();
-            let values: Vec<f64> = (0..n)
-                .map(|_| match init {
-                    Init::Uniform(fan_in) => (2.0 * rng.random::<f64>() - 1.0) / (fan_in as f64).sqrt(),
-                    Init::Ones => 1.0,
-                    Init::Zeros => 0.0,
-                    Init::Normal(sd) => {
-                        let (u1, u2): (f64, f64) = (rng.random::<f64>().max(1e-12), rng.random());
-                        sd * (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
-                    }
-                })
-                .collect();
-            tensors.insert(name, Tensor::from_vec(values, shape, &Device::Cpu)?.to_dtype(dtype)?);
-        }
+        let tensors = seeded_tensors(config.tensors(side), seed, dtype)?;
         Ok(VolumeNet { config: config.clone(), side, tensors, trainable: false })
     }
 
@@ -275,9 +249,7 @@ impl VolumeNet {
     }
 
     fn linear(&self, x: &Tensor, name: &str) -> Result<Tensor> {
-        let w = self.tensor(&format!("{name}.weight"));
-        let b = self.tensor(&format!("{name}.bias"));
-        Ok(x.broadcast_matmul(&w.t()?)?.broadcast_add(b)?)
+        Ok(linear(x, self.tensor(&format!("{name}.weight")), self.tensor(&format!("{name}.bias")))?)
     }
 
     fn data(&self, values: Vec<f64>, shape: (usize, usize)) -> Result<Tensor> {
@@ -612,22 +584,11 @@ impl VolumeNet {
 
     /// LayerNorm over the last dimension (eps 1e-5) from differentiable ops.
     fn layer_norm(&self, x: &Tensor, name: &str) -> Result<Tensor> {
-        let mean = x.mean_keepdim(D::Minus1)?;
-        let centred = x.broadcast_sub(&mean)?;
-        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
-        let normed = centred.broadcast_div(&(var + 1e-5)?.sqrt()?)?;
-        Ok(normed
-            .broadcast_mul(self.tensor(&format!("{name}.weight")))?
-            .broadcast_add(self.tensor(&format!("{name}.bias")))?)
+        Ok(layer_norm(x, self.tensor(&format!("{name}.weight")), self.tensor(&format!("{name}.bias")))?)
     }
 }
 
 /// softplus(x) = max(x, 0) + log(1 + exp(−|x|)), stable for any x.
 fn softplus(x: &Tensor) -> Result<Tensor> {
     Ok((x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?)?)
-}
-
-fn shape_text(shape: &[usize]) -> String {
-    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
-    format!("({})", dims.join(", "))
 }
