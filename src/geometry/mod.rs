@@ -163,6 +163,12 @@ pub fn view_heading(agent_heading: f64, view: u32, views: u32) -> f64 {
     wrap_angle(agent_heading - view as f64 * std::f64::consts::TAU / views as f64)
 }
 
+/// Distance on the floor plane (x, z) between two world points: how far apart two agent
+/// positions are, whatever their heights.
+pub fn floor_distance(a: [f64; 3], b: [f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
 /// Wraps an angle to [0, 2π).
 pub fn wrap_angle(a: f64) -> f64 {
     let t = a.rem_euclid(std::f64::consts::TAU);

@@ -93,9 +93,20 @@ pub fn parse_shard(s: &str) -> Result<(u32, u32)> {
 /// The shard an episode belongs to: the first 8 bytes of sha256(episode_id), modulo n.
 /// It depends on the id alone, so adding episodes never moves existing ones.
 pub fn shard_of(episode_id: &str, shards: u32) -> u32 {
-    let h = Sha256::digest(episode_id.as_bytes());
-    let v = u64::from_be_bytes(h[..8].try_into().expect("8 bytes"));
-    (v % shards as u64) as u32
+    (hash64(episode_id) % shards as u64) as u32
+}
+
+/// The first 8 bytes of sha256(`key`), big-endian.
+fn hash64(key: &str) -> u64 {
+    let h = Sha256::digest(key.as_bytes());
+    u64::from_be_bytes(h[..8].try_into().expect("8 bytes"))
+}
+
+/// A random stream that depends on `key` alone (a seed and the identity of what it draws
+/// for: a step, a candidate), so shards, thread counts and reruns draw the same numbers.
+pub fn seeded_rng(key: &str) -> rand_chacha::ChaCha8Rng {
+    use rand::SeedableRng;
+    rand_chacha::ChaCha8Rng::seed_from_u64(hash64(key))
 }
 
 /// The hash a stage's manifest entries record for its configuration: what a rerun compares

@@ -11,7 +11,7 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use anyhow::{anyhow, bail, Context, Result};
-use candle_core::{Device, Tensor};
+use candle_core::{Device, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
 use super::optim::AdamW;
@@ -51,11 +51,9 @@ pub fn save(path: &Path, opt: &AdamW, info: &CheckpointInfo, model_config: &serd
 }
 
 /// Writes the model's weights alone (what `gaussians.weights` takes), atomically.
-pub fn save_weights(path: &Path, opt: &AdamW, model_config: &serde_json::Value) -> Result<()> {
+pub fn save_weights(path: &Path, vars: &[(String, Var)], model_config: &serde_json::Value) -> Result<()> {
     let meta: HashMap<String, String> = [(META_MODEL_CONFIG.to_string(), serde_json::to_string(model_config)?)].into();
-    // The feature loss's networks train beside the model and are written by it, apart.
-    let model_vars = opt.vars.iter().filter(|v| !super::feature::owns(&v.name));
-    let bytes = safetensors::serialize(model_vars.map(|v| (v.name.as_str(), v.var.as_tensor())), Some(meta))
+    let bytes = safetensors::serialize(vars.iter().map(|(n, v)| (n.as_str(), v.as_tensor())), Some(meta))
         .map_err(|e| anyhow!("{}: serialising the weights: {e}", path.display()))?;
     write_atomic(path, &bytes)
 }

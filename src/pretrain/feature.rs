@@ -76,11 +76,6 @@ pub struct FeatureLoss {
     pub data: FeatureSet,
 }
 
-/// Whether an optimiser variable is one of the feature loss's (not the Gaussian model's).
-pub fn owns(name: &str) -> bool {
-    name.starts_with("fusion.") || name.starts_with("volume.")
-}
-
 /// A camera of the same pose and field of view at `side × side` pixels.
 fn resized(c: &SplatCamera, side: u32) -> SplatCamera {
     let (sx, sy) = (side as f32 / c.width as f32, side as f32 / c.height as f32);

@@ -304,7 +304,8 @@ pub fn train_with(
     }
     progress.finish();
     if end == settings.steps {
-        checkpoint::save_weights(&files.weights(), &opt, &config)?;
+        // The model's own variables: the feature loss's networks are written by it, apart.
+        checkpoint::save_weights(&files.weights(), &model.named_vars(), &config)?;
         if let Some(f) = feature {
             f.save(&files.dir)?;
         }

@@ -21,10 +21,8 @@ use std::sync::Arc;
 use anyhow::{anyhow, bail, Context, Result};
 use arrow::array::{ArrayRef, BooleanArray, Float32Array, RecordBatch, StringArray, UInt32Array};
 use candle_core::{DType, Tensor};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use rand::Rng;
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 
 use crate::dataset::arrays::{fixed_size_list, list, spec_type};
 use crate::dataset::episodes::read_episodes;
@@ -38,17 +36,13 @@ use crate::encoder::Weights;
 use crate::fusion::{Branches, FusionConfig, FusionInputs, FusionNet};
 use crate::gaussians::learned::LearnedInitialiser;
 use crate::geometry::{Intrinsics, Pose};
-use crate::pipeline::{PipelineConfig, ShardContext, ShardOutput, Stage, StageName};
+use crate::pipeline::{seeded_rng, PipelineConfig, ShardContext, ShardOutput, Stage, StageName};
 use crate::progress::Progress;
 use crate::render::splat::gpu::GpuOptions;
 use crate::render::splat::{Gaussians, SplatCamera, SplatSettings, Splatter};
 use crate::render::volume::{CloudIndex, VolumeRenderer, VolumeSettings};
 use crate::sim::Rig;
 use crate::world::Worlds;
-
-/// ETPNav's `loc_noise`: a candidate this close (floor distance, metres) to a position the
-/// agent stood on is a visited node.
-pub const VISITED_RADIUS: f64 = 0.5;
 
 /// The heading of view 0 of a future panorama.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -290,7 +284,7 @@ impl Stage for FuseStage {
                 views_done += (ks.len() * f.views as usize) as u64;
                 for (j, &k) in ks.iter().enumerate() {
                     let c = &sc.candidates[k];
-                    let nearest = visited.iter().map(|&v| floor_distance(c.position, v)).fold(f64::INFINITY, f64::min);
+                    let nearest = super::render::nearest_visited(c.position, &visited);
                     let ghost =
                         ghost.get(&(id.to_string(), step, nearest_view(c.angle, sc.views.len()))).ok_or_else(|| {
                             anyhow!(
@@ -305,7 +299,7 @@ impl Stage for FuseStage {
                         future: &fused.futures[j],
                         ghost,
                         views: f.keep_views.then(|| fused.views[j].as_slice()),
-                        visited: nearest <= VISITED_RADIUS,
+                        visited: nearest <= super::render::VISITED_RADIUS,
                         goal_distance: teacher.distances[k],
                         teacher: teacher.pick == Some(k),
                     });
@@ -333,10 +327,6 @@ impl Stage for FuseStage {
     }
 }
 
-fn floor_distance(a: [f64; 3], b: [f64; 3]) -> f64 {
-    ((a[0] - b[0]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
-}
-
 /// The current view facing a candidate: views are 2π/views apart clockwise from the
 /// heading, the sense of candidate angles.
 pub fn nearest_view(angle: f64, views: usize) -> u32 {
@@ -349,11 +339,8 @@ fn future_headings(f: &FuseConfig, sc: &StepContext) -> Vec<f64> {
     (0..sc.candidates.len())
         .map(|k| match f.headings {
             FutureHeadings::Agent => sc.agent_heading,
-            FutureHeadings::Random => {
-                let h = Sha256::digest(format!("future/{}/{}/{}/{k}", f.seed, sc.episode_id, sc.step).as_bytes());
-                let mut rng = ChaCha8Rng::seed_from_u64(u64::from_be_bytes(h[..8].try_into().expect("8 bytes")));
-                rng.random_range(0.0..std::f64::consts::TAU)
-            }
+            FutureHeadings::Random => seeded_rng(&format!("future/{}/{}/{}/{k}", f.seed, sc.episode_id, sc.step))
+                .random_range(0.0..std::f64::consts::TAU),
         })
         .collect()
 }
@@ -581,7 +568,9 @@ struct Rows {
     headings: Vec<f32>,
     future: Vec<f32>,
     ghost: Vec<f32>,
-    views: Vec<Option<Vec<f32>>>,
+    /// The rows' view representations, row after row (fuse.keep_views; empty otherwise).
+    views: Vec<f32>,
+    view_lens: Vec<usize>,
     visited: Vec<bool>,
     goal: Vec<Option<f32>>,
     teacher: Vec<bool>,
@@ -610,7 +599,10 @@ impl Rows {
         self.headings.push(crate::geometry::wrap_angle(r.heading) as f32);
         self.future.extend_from_slice(r.future);
         self.ghost.extend_from_slice(r.ghost);
-        self.views.push(r.views.map(<[f32]>::to_vec));
+        if let Some(v) = r.views {
+            self.views.extend_from_slice(v);
+            self.view_lens.push(v.len());
+        }
         self.visited.push(r.visited);
         self.goal.push(r.goal_distance.map(|d| d as f32));
         self.teacher.push(r.teacher);
@@ -627,10 +619,8 @@ impl Rows {
         };
         // fuse.keep_views holds for the whole run: every row has its views, or none has.
         let n = self.ids.len();
-        let views = if self.views.iter().all(Option::is_some) && n > 0 {
-            let lens: Vec<usize> = self.views.iter().map(|v| v.as_ref().map_or(0, Vec::len)).collect();
-            let values: Vec<f32> = self.views.into_iter().flatten().flatten().collect();
-            list(spec_type(spec, "view_embeddings"), &lens, f(values))?
+        let views = if self.view_lens.len() == n && n > 0 {
+            list(spec_type(spec, "view_embeddings"), &self.view_lens, f(self.views))?
         } else {
             arrow::array::new_null_array(spec_type(spec, "view_embeddings"), n)
         };

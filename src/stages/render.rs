@@ -8,10 +8,8 @@ use std::time::Instant;
 
 use anyhow::{anyhow, Result};
 use arrow::array::{ArrayRef, Float32Array, RecordBatch, StringArray, UInt32Array, UInt8Array};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use rand::Rng;
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 
 use crate::dataset::arrays::{fixed_size_list, list, spec_type};
 use crate::dataset::gaussians::decode_gaussians;
@@ -19,8 +17,8 @@ use crate::dataset::intervals::for_each_step;
 use crate::dataset::trajectories::{read_step_context, StepContext};
 use crate::dataset::{self, PartWriter};
 use crate::gaussians::learned::LearnedInitialiser;
-use crate::geometry::{Intrinsics, Pose};
-use crate::pipeline::{PipelineConfig, ShardContext, ShardOutput, Stage, StageName};
+use crate::geometry::{floor_distance, Intrinsics, Pose};
+use crate::pipeline::{seeded_rng, PipelineConfig, ShardContext, ShardOutput, Stage, StageName};
 use crate::progress::Progress;
 use crate::render::splat::gpu::GpuOptions;
 use crate::render::splat::{DeviceChoice, Gaussians, SplatCamera, SplatImage, SplatSettings, Splatter};
@@ -85,23 +83,27 @@ pub struct Target {
     pub recorded: Option<(Intrinsics, crate::sim::View)>,
 }
 
-fn floor_distance(a: [f64; 3], b: [f64; 3]) -> f64 {
-    ((a[0] - b[0]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+/// ETPNav's `loc_noise`: a candidate this close (floor distance, metres) to a position the
+/// agent stood on is a visited node.
+pub const VISITED_RADIUS: f64 = 0.5;
+
+/// Floor distance from `p` to the nearest of the agent's positions so far.
+pub fn nearest_visited(p: [f64; 3], visited: &[[f64; 3]]) -> f64 {
+    visited.iter().map(|&v| floor_distance(p, v)).fold(f64::INFINITY, f64::min)
 }
 
 /// The targets of one step.
 pub fn targets(cfg: &PipelineConfig, ctx: &StepContext, visited: &[[f64; 3]]) -> Vec<Target> {
     let rig = cfg.rig();
     let r = &cfg.render;
-    let nearest = |p: [f64; 3]| visited.iter().map(|&v| floor_distance(p, v)).fold(f64::INFINITY, f64::min);
+    let nearest = |p: [f64; 3]| nearest_visited(p, visited);
     let mut out = Vec::new();
     for (k, c) in ctx.candidates.iter().enumerate() {
         let views = match r.views {
             TargetViews::Panorama => (0..rig.views).map(|v| (v, rig.pose(c.position, ctx.agent_heading, v))).collect(),
             TargetViews::Facing => vec![(0, rig.pose(c.position, ctx.agent_heading - c.angle, 0))],
             TargetViews::RandomHeading => {
-                let h = Sha256::digest(format!("heading/{}/{}/{}/{k}", r.seed, ctx.episode_id, ctx.step).as_bytes());
-                let mut rng = ChaCha8Rng::seed_from_u64(u64::from_be_bytes(h[..8].try_into().expect("8 bytes")));
+                let mut rng = seeded_rng(&format!("heading/{}/{}/{}/{k}", r.seed, ctx.episode_id, ctx.step));
                 vec![(0, rig.pose(c.position, rng.random_range(0.0..std::f64::consts::TAU), 0))]
             }
         };
@@ -115,10 +117,9 @@ pub fn targets(cfg: &PipelineConfig, ctx: &StepContext, visited: &[[f64; 3]]) ->
     }
     if r.random_targets > 0 {
         // Seeded by the step's identity so shards and reruns agree.
-        let h = Sha256::digest(format!("{}/{}/{}", r.seed, ctx.episode_id, ctx.step).as_bytes());
-        let mut rng = ChaCha8Rng::seed_from_u64(u64::from_be_bytes(h[..8].try_into().expect("8 bytes")));
+        let mut rng = seeded_rng(&format!("{}/{}/{}", r.seed, ctx.episode_id, ctx.step));
         let unvisited: Vec<usize> =
-            (0..ctx.candidates.len()).filter(|&k| nearest(ctx.candidates[k].position) > 0.5).collect();
+            (0..ctx.candidates.len()).filter(|&k| nearest(ctx.candidates[k].position) > VISITED_RADIUS).collect();
         for _ in 0..r.random_targets.min(3) {
             if unvisited.is_empty() {
                 break;
@@ -153,7 +154,7 @@ fn holdout_targets(c: &CaptureWorld, frames: &[usize], visited: &[[f64; 3]]) -> 
         .map(|&k| {
             let frame = c.index.load_frame(k)?;
             let t = frame.pose.translation;
-            let nearest = visited.iter().map(|&v| floor_distance([t.x, t.y, t.z], v)).fold(f64::INFINITY, f64::min);
+            let nearest = nearest_visited([t.x, t.y, t.z], visited);
             Ok(Target {
                 kind: "holdout",
                 candidate: k as u32,
