@@ -24,6 +24,9 @@ pub struct PointGrid {
     cell: f64,
     cells: CellMap<Cell, Vec<Entry>>,
     len: usize,
+    /// The smallest and largest cell coordinates ever filled (removals do not shrink them).
+    lo: Cell,
+    hi: Cell,
 }
 
 impl PointGrid {
@@ -31,7 +34,7 @@ impl PointGrid {
     /// a few times the typical K-th neighbour distance is a good choice.
     pub fn new(cell: f64) -> Self {
         assert!(cell > 0.0 && cell.is_finite(), "grid cell edge must be positive");
-        PointGrid { cell, cells: CellMap::default(), len: 0 }
+        PointGrid { cell, cells: CellMap::default(), len: 0, lo: [i32::MAX; 3], hi: [i32::MIN; 3] }
     }
 
     pub fn cell_edge(&self) -> f64 {
@@ -85,7 +88,12 @@ impl PointGrid {
     }
 
     pub fn insert(&mut self, index: u32, p: &[f32; 3]) {
-        self.cells.entry(self.cell_of(p)).or_default().push(Entry { index, p: *p });
+        let c = self.cell_of(p);
+        for a in 0..3 {
+            self.lo[a] = self.lo[a].min(c[a]);
+            self.hi[a] = self.hi[a].max(c[a]);
+        }
+        self.cells.entry(c).or_default().push(Entry { index, p: *p });
         self.len += 1;
     }
 
@@ -110,34 +118,49 @@ impl PointGrid {
 
     /// The `k` nearest points to `points[me]` other than `me`, ascending by (d², index):
     /// the canonical K nearest, whatever order the cells hold them in. Scans cubic shells of
-    /// cells outwards until the k-th is strictly closer than anything outside the shells.
+    /// cells outwards until the k-th is strictly closer than anything outside the shells;
+    /// within a shell, cells nearest first, and a cell whose box is farther than the k-th
+    /// found so far is neither looked up nor scanned (nothing in it can enter the list).
     pub fn nearest(&self, points: &[[f32; 3]], me: u32, k: usize) -> Vec<(f32, u32)> {
         let mut best: Vec<(f32, u32)> = Vec::with_capacity(k + 1);
-        if k == 0 {
+        if k == 0 || self.len == 0 {
             return best;
         }
         let p = &points[me as usize];
         let c = self.cell_of(p);
-        let mut seen = 0usize;
+        let mut shell: Vec<(f64, Cell)> = Vec::with_capacity(26);
         let mut r = 0i32;
         loop {
             if r == 0 {
-                seen += self.scan(c, p, me, k, &mut best);
+                self.scan(c, p, me, k, &mut best);
             } else {
+                shell.clear();
                 for i in -r..=r {
                     for j in -r..=r {
                         if i.abs() == r || j.abs() == r {
                             for l in -r..=r {
-                                seen += self.scan([c[0] + i, c[1] + j, c[2] + l], p, me, k, &mut best);
+                                let cell = [c[0] + i, c[1] + j, c[2] + l];
+                                shell.push((self.box_d2(p, &cell), cell));
                             }
                         } else {
-                            seen += self.scan([c[0] + i, c[1] + j, c[2] - r], p, me, k, &mut best);
-                            seen += self.scan([c[0] + i, c[1] + j, c[2] + r], p, me, k, &mut best);
+                            for l in [-r, r] {
+                                let cell = [c[0] + i, c[1] + j, c[2] + l];
+                                shell.push((self.box_d2(p, &cell), cell));
+                            }
                         }
                     }
                 }
+                shell.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+                for &(box_d2, cell) in &shell {
+                    // d2 rounds in f32: the margin keeps "farther" true for the computed values.
+                    if best.len() == k && box_d2 * (1.0 - 1e-5) > best[k - 1].0 as f64 {
+                        break;
+                    }
+                    self.scan(cell, p, me, k, &mut best);
+                }
             }
-            if seen >= self.len {
+            // Every cell of the grid lies within the (2r+1)³ block: nothing is left out.
+            if (0..3).all(|a| c[a] - r <= self.lo[a] && self.hi[a] <= c[a] + r) {
                 return best;
             }
             if best.len() == k {
@@ -159,25 +182,203 @@ impl PointGrid {
         }
     }
 
-    /// Offers the points of one cell to the sorted `best` (at most `k`); returns how many
-    /// points the cell holds.
-    fn scan(&self, cell: Cell, p: &[f32; 3], me: u32, k: usize, best: &mut Vec<(f32, u32)>) -> usize {
-        let Some(list) = self.cells.get(&cell) else { return 0 };
-        for q in list {
-            if q.index == me {
+    /// Squared distance from `p` to the box of `cell`, less a margin for the rounding of
+    /// [`Self::cell_of`]'s division: no point filed in the cell is closer.
+    fn box_d2(&self, p: &[f32; 3], cell: &Cell) -> f64 {
+        let mut s = 0.0;
+        for a in 0..3 {
+            let x = p[a] as f64;
+            let lo = cell[a] as f64 * self.cell;
+            let hi = (cell[a] + 1) as f64 * self.cell;
+            let d = (lo - x).max(x - hi) - 1e-9;
+            if d > 0.0 {
+                s += d * d;
+            }
+        }
+        s
+    }
+
+    /// Offers the points of one cell to the sorted `best` (at most `k`).
+    fn scan(&self, cell: Cell, p: &[f32; 3], me: u32, k: usize, best: &mut Vec<(f32, u32)>) {
+        if let Some(list) = self.cells.get(&cell) {
+            offer(list, p, me, k, best);
+        }
+    }
+
+    /// The cells that hold points, in no particular order.
+    pub fn cells(&self) -> impl Iterator<Item = &Cell> {
+        self.cells.keys()
+    }
+
+    /// The points of the 27 cells around `centre`, looked up once for every query from it.
+    pub fn block(&self, centre: Cell) -> Block<'_> {
+        let mut cells: [&[Entry]; 27] = [&[]; 27];
+        for (slot, cell) in cells.iter_mut().enumerate() {
+            let (dx, dy, dz) = (slot as i32 / 9 - 1, slot as i32 / 3 % 3 - 1, slot as i32 % 3 - 1);
+            *cell = self.points_of_cell(&[centre[0] + dx, centre[1] + dy, centre[2] + dz]);
+        }
+        Block { centre, cells }
+    }
+
+    /// [`Self::nearest`] for a point of `block`'s centre cell from the block alone, or None
+    /// when its 27 cells cannot settle the answer (a wider search is needed).
+    pub fn nearest_in_block(&self, block: &Block, p: &[f32; 3], me: u32, k: usize) -> Option<Vec<(f32, u32)>> {
+        let mut best: Vec<(f32, u32)> = Vec::with_capacity(k + 1);
+        if k == 0 || self.len == 0 {
+            return Some(best);
+        }
+        let c = block.centre;
+        offer(block.cells[13], p, me, k, &mut best);
+        let mut shell = [(0f64, 0u8); 26];
+        let mut n = 0;
+        for slot in 0..27u8 {
+            if slot != 13 && !block.cells[slot as usize].is_empty() {
+                let (dx, dy, dz) = (slot as i32 / 9 - 1, slot as i32 / 3 % 3 - 1, slot as i32 % 3 - 1);
+                shell[n] = (self.box_d2(p, &[c[0] + dx, c[1] + dy, c[2] + dz]), slot);
+                n += 1;
+            }
+        }
+        let shell = &mut shell[..n];
+        shell.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+        for &(box_d2, slot) in shell.iter() {
+            // d2 rounds in f32: the margin keeps "farther" true for the computed values.
+            if best.len() == k && box_d2 * (1.0 - 1e-5) > best[k - 1].0 as f64 {
+                break;
+            }
+            offer(block.cells[slot as usize], p, me, k, &mut best);
+        }
+        if (0..3).all(|a| c[a] - 1 <= self.lo[a] && self.hi[a] <= c[a] + 1) {
+            return Some(best);
+        }
+        if best.len() == k {
+            let gap = (0..3)
+                .map(|a| {
+                    let lo = (c[a] - 1) as f64 * self.cell;
+                    let hi = (c[a] + 2) as f64 * self.cell;
+                    (p[a] as f64 - lo).min(hi - p[a] as f64)
+                })
+                .fold(f64::INFINITY, f64::min)
+                - 1e-9;
+            if gap > 0.0 && (best[k - 1].0 as f64) < gap * gap * (1.0 - 1e-5) {
+                return Some(best);
+            }
+        }
+        None
+    }
+}
+
+/// The points of the 27 cells around one cell ([`PointGrid::block`]).
+pub struct Block<'a> {
+    pub centre: Cell,
+    cells: [&'a [Entry]; 27],
+}
+
+impl<'a> Block<'a> {
+    /// The points of the centre cell.
+    pub fn own(&self) -> &'a [Entry] {
+        self.cells[13]
+    }
+
+    /// Whether the inclusive cell box lies within the 27 cells.
+    pub fn covers(&self, lo: Cell, hi: Cell) -> bool {
+        (0..3).all(|a| lo[a] >= self.centre[a] - 1 && hi[a] <= self.centre[a] + 1)
+    }
+
+    /// Calls `f` with the points of each non-empty cell of a box that [`Self::covers`] accepts.
+    pub fn each_in_box(&self, lo: Cell, hi: Cell, mut f: impl FnMut(&[Entry])) {
+        let c = self.centre;
+        for x in lo[0]..=hi[0] {
+            for y in lo[1]..=hi[1] {
+                for z in lo[2]..=hi[2] {
+                    let slot = ((x - c[0] + 1) * 9 + (y - c[1] + 1) * 3 + (z - c[2] + 1)) as usize;
+                    let list = self.cells[slot];
+                    if !list.is_empty() {
+                        f(list);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Offers `list` to the sorted `best` (at most `k` by (d², index)), `me` left out.
+#[inline]
+fn offer(list: &[Entry], p: &[f32; 3], me: u32, k: usize, best: &mut Vec<(f32, u32)>) {
+    for q in list {
+        if q.index == me {
+            continue;
+        }
+        let e = (d2(p, &q.p), q.index);
+        if best.len() == k {
+            let last = best[k - 1];
+            if e.0.total_cmp(&last.0).then(e.1.cmp(&last.1)).is_ge() {
                 continue;
             }
-            let e = (d2(p, &q.p), q.index);
-            if best.len() == k {
-                let last = best[k - 1];
-                if e.0.total_cmp(&last.0).then(e.1.cmp(&last.1)).is_ge() {
-                    continue;
-                }
-                best.pop();
-            }
-            let at = best.partition_point(|b| b.0.total_cmp(&e.0).then(b.1.cmp(&e.1)).is_lt());
-            best.insert(at, e);
+            best.pop();
         }
-        list.len()
+        let at = best.partition_point(|b| b.0.total_cmp(&e.0).then(b.1.cmp(&e.1)).is_lt());
+        best.insert(at, e);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    use super::*;
+
+    /// The first k other points by (d², index), by sorting all of them.
+    fn brute_force(points: &[[f32; 3]], me: usize, k: usize) -> Vec<(f32, u32)> {
+        let mut all: Vec<(f32, u32)> =
+            (0..points.len()).filter(|&j| j != me).map(|j| (d2(&points[me], &points[j]), j as u32)).collect();
+        all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        all.truncate(k);
+        all
+    }
+
+    /// Both queries against brute force on clustered points with exact duplicates (ties broken
+    /// by index) and far outliers (wider than a block), at cell edges from far below to far
+    /// above the K-th distance, so the shell pruning, the block's fallback and the
+    /// exhaustion stop are all taken.
+    #[test]
+    fn nearest_queries_match_brute_force() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let mut points: Vec<[f32; 3]> = Vec::new();
+        for _ in 0..6 {
+            let c: [f32; 3] = [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)];
+            for _ in 0..150 {
+                points.push([0, 1, 2].map(|a| c[a] + rng.random_range(-0.05f32..0.05)));
+            }
+        }
+        for i in 0..40 {
+            points.push(points[i * 7]);
+        }
+        for _ in 0..10 {
+            points.push([0, 1, 2].map(|_| rng.random_range(-1.5f32..1.5)));
+        }
+        for edge in [0.025, 0.05, 0.2, 0.7, 50.0] {
+            let mut grid = PointGrid::new(edge);
+            for (i, p) in points.iter().enumerate() {
+                grid.insert(i as u32, p);
+            }
+            for k in [1, 16] {
+                let mut settled = 0;
+                for me in 0..points.len() {
+                    let want = brute_force(&points, me, k);
+                    assert_eq!(grid.nearest(&points, me as u32, k), want, "nearest, edge {edge}, k {k}, point {me}");
+                    let block = grid.block(grid.cell_of(&points[me]));
+                    if let Some(got) = grid.nearest_in_block(&block, &points[me], me as u32, k) {
+                        assert_eq!(got, want, "nearest_in_block, edge {edge}, k {k}, point {me}");
+                        settled += 1;
+                    }
+                }
+                // The block settles most queries except where cells are far smaller than the
+                // K-th distance.
+                if edge >= 0.2 {
+                    assert!(settled > points.len() / 2, "edge {edge}, k {k}: {settled} settled by the block");
+                }
+            }
+        }
     }
 }

@@ -22,13 +22,29 @@
 
 use rayon::prelude::*;
 
-use super::grid::{Cell, Entry, PointGrid};
+use super::grid::{Block, Cell, Entry, PointGrid};
 use super::{density_of, eq4_neighbourhood, near_occupied, quantile, voxel_key, within_radius, StqParams, StqResult};
 use super::{CellMap, CellSet};
 
 type Voxel = (i32, i32, i32);
 
-#[derive(Clone)]
+/// Recomputed neighbour lists of one batch of survivors: `k` entries per id, and the
+/// density from them (computed where the list is, in parallel).
+#[derive(Default)]
+struct Rows {
+    ids: Vec<u32>,
+    density: Vec<f32>,
+    lists: Vec<(f32, u32)>,
+}
+
+impl Rows {
+    fn push(&mut self, i: u32, nb: &[(f32, u32)]) {
+        self.ids.push(i);
+        self.density.push(density_of(nb));
+        self.lists.extend_from_slice(nb);
+    }
+}
+
 pub struct IncrementalStq {
     params: StqParams,
     /// B_t in arrival order; indices into it are the point ids.
@@ -42,11 +58,39 @@ pub struct IncrementalStq {
     survivors: PointGrid,
     /// k = min(K, survivors − 1) of the last step.
     k: usize,
-    /// Canonical neighbours of each survivor, `params.k` slots per point, first `k` valid.
-    neighbours: Vec<u32>,
+    /// Canonical neighbours of each survivor as (d², index), `params.k` slots per point,
+    /// first `k` valid. The d² are kept so a merge does not re-read the neighbours'
+    /// positions, scattered over B_t.
+    neighbours: Vec<(f32, u32)>,
     /// d² of the k-th neighbour.
     kth: Vec<f32>,
     density: Vec<f32>,
+}
+
+/// A copy with the same spare capacity as the original (a derived clone would have none), so
+/// the copy's next step costs what the original's would: the benchmark times step 15 on
+/// copies of the state after step 14.
+impl Clone for IncrementalStq {
+    fn clone(&self) -> Self {
+        fn spare<T: Clone>(v: &Vec<T>) -> Vec<T> {
+            let mut copy = Vec::with_capacity(v.capacity());
+            copy.extend_from_slice(v);
+            copy
+        }
+        IncrementalStq {
+            params: self.params.clone(),
+            xyz: spare(&self.xyz),
+            in_window: spare(&self.in_window),
+            occupancy: self.occupancy.clone(),
+            occupied_voxels: self.occupied_voxels,
+            searched: spare(&self.searched),
+            survivors: self.survivors.clone(),
+            k: self.k,
+            neighbours: spare(&self.neighbours),
+            kth: spare(&self.kth),
+            density: spare(&self.density),
+        }
+    }
 }
 
 impl IncrementalStq {
@@ -82,7 +126,7 @@ impl IncrementalStq {
         self.xyz.extend_from_slice(new_points);
         self.in_window.resize(n, false);
         self.searched.resize(n, false);
-        self.neighbours.resize(n * kk, 0);
+        self.neighbours.resize(n * kk, (0.0, 0));
         self.kth.resize(n, 0.0);
         self.density.resize(n, 0.0);
 
@@ -206,8 +250,25 @@ impl IncrementalStq {
         let all: Vec<u32> = self.survivor_ids();
         self.tune_grid(&all, k);
         let kk = self.params.k;
-        let rows: Vec<(u32, Vec<(f32, u32)>)> = if k != self.k {
-            all.par_iter().with_min_len(256).map(|&i| (i, self.survivors.nearest(&self.xyz, i, k))).collect()
+        let grid = &self.survivors;
+        let query = |block: &Block, e: &Entry| {
+            grid.nearest_in_block(block, &e.p, e.index, k).unwrap_or_else(|| grid.nearest(&self.xyz, e.index, k))
+        };
+        let rows: Vec<Rows> = if k != self.k {
+            // Every survivor re-queried, cell by cell: the 27 cells around are looked up once.
+            let cells: Vec<Cell> = grid.cells().copied().collect();
+            cells
+                .par_iter()
+                .with_min_len(16)
+                .map(|c| {
+                    let block = grid.block(*c);
+                    let mut rows = Rows::default();
+                    for e in block.own() {
+                        rows.push(e.index, &query(&block, e));
+                    }
+                    rows
+                })
+                .collect()
         } else if added.is_empty() && removed.is_empty() {
             Vec::new()
         } else {
@@ -225,33 +286,55 @@ impl IncrementalStq {
             }
             let old = self.k;
             let (cells, wide) = self.candidates(&all, added, removed);
-            let update = |i: u32, near: Option<&Neighbourhood>| {
+            let update = |i: u32, blocks: Option<(&Block, &Block)>| {
                 let list = &self.neighbours[i as usize * kk..i as usize * kk + old];
-                if is_added[i as usize] || (!removed.is_empty() && list.iter().any(|&j| is_removed[j as usize])) {
-                    return Some((i, self.survivors.nearest(&self.xyz, i, k)));
+                if is_added[i as usize] || (!removed.is_empty() && list.iter().any(|&(_, j)| is_removed[j as usize])) {
+                    let e = Entry { index: i, p: self.xyz[i as usize] };
+                    return Some((
+                        i,
+                        match blocks {
+                            Some((_, block)) => query(block, &e),
+                            None => grid.nearest(&self.xyz, i, k),
+                        },
+                    ));
                 }
-                self.merge_newcomers(i, &newcomers, near).map(|nb| (i, nb))
+                self.merge_newcomers(i, &newcomers, blocks.map(|b| b.0)).map(|nb| (i, nb))
             };
             let update = &update;
             let newcomers = &newcomers;
-            let mut rows: Vec<(u32, Vec<(f32, u32)>)> = cells
+            let mut rows: Vec<Rows> = cells
                 .par_iter()
                 .with_min_len(16)
-                .flat_map_iter(|c| {
-                    let near = Neighbourhood::of(newcomers, *c);
-                    self.survivors.points_of_cell(c).iter().filter_map(move |e| update(e.index, Some(&near)))
+                .map(|c| {
+                    let near = newcomers.block(*c);
+                    let block = grid.block(*c);
+                    let mut rows = Rows::default();
+                    for e in block.own() {
+                        if let Some((i, nb)) = update(e.index, Some((&near, &block))) {
+                            rows.push(i, &nb);
+                        }
+                    }
+                    rows
                 })
                 .collect();
-            rows.par_extend(wide.par_iter().with_min_len(256).filter_map(|&i| update(i, None)));
+            rows.par_extend(wide.par_chunks(256).map(|chunk| {
+                let mut rows = Rows::default();
+                for &i in chunk {
+                    if let Some((i, nb)) = update(i, None) {
+                        rows.push(i, &nb);
+                    }
+                }
+                rows
+            }));
             rows
         };
         self.k = k;
-        for (i, nb) in rows {
-            let i = i as usize;
-            self.density[i] = density_of(&nb);
-            self.kth[i] = nb.last().map_or(0.0, |e| e.0);
-            for (slot, &(_, j)) in self.neighbours[i * kk..].iter_mut().zip(&nb) {
-                *slot = j;
+        for rows in rows {
+            for (r, (&i, &density)) in rows.ids.iter().zip(&rows.density).enumerate() {
+                let (i, nb) = (i as usize, &rows.lists[r * k..(r + 1) * k]);
+                self.density[i] = density;
+                self.kth[i] = nb.last().map_or(0.0, |e| e.0);
+                self.neighbours[i * kk..i * kk + k].copy_from_slice(nb);
             }
         }
         all
@@ -299,14 +382,14 @@ impl IncrementalStq {
     /// newcomer is within its K-th distance (a newcomer that enters the list has d² at most
     /// the old K-th, so it lies in that closed ball). `near`, the newcomers around the
     /// survivor's cell, saves the grid lookups when the ball stays within it.
-    fn merge_newcomers(&self, i: u32, newcomers: &PointGrid, near: Option<&Neighbourhood>) -> Option<Vec<(f32, u32)>> {
+    fn merge_newcomers(&self, i: u32, newcomers: &PointGrid, near: Option<&Block>) -> Option<Vec<(f32, u32)>> {
         let (k, kk) = (self.k, self.params.k);
         if k == 0 {
             return None;
         }
         let p = &self.xyz[i as usize];
         let kth = self.kth[i as usize];
-        let last = self.neighbours[i as usize * kk + k - 1];
+        let last = self.neighbours[i as usize * kk + k - 1].1;
         let (lo, hi) = newcomers.cells_of_ball(p, kth_ball_radius(kth));
         let mut fresh: Vec<(f32, u32)> = Vec::new();
         let mut offer = |list: &[Entry]| {
@@ -329,13 +412,22 @@ impl IncrementalStq {
         if fresh.is_empty() {
             return None;
         }
-        let mut nb: Vec<(f32, u32)> = self.neighbours[i as usize * kk..i as usize * kk + k]
-            .iter()
-            .map(|&j| (super::d2(p, &self.xyz[j as usize]), j))
-            .chain(fresh)
-            .collect();
-        nb.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        nb.truncate(k);
+        // Both lists ascending by (d², index): merge them, keeping the first k.
+        fresh.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        let kept = &self.neighbours[i as usize * kk..i as usize * kk + k];
+        let mut nb: Vec<(f32, u32)> = Vec::with_capacity(k);
+        let (mut a, mut b) = (0, 0);
+        while nb.len() < k {
+            let take_fresh = b < fresh.len()
+                && (a == kept.len() || fresh[b].0.total_cmp(&kept[a].0).then(fresh[b].1.cmp(&kept[a].1)).is_lt());
+            if take_fresh {
+                nb.push(fresh[b]);
+                b += 1;
+            } else {
+                nb.push(kept[a]);
+                a += 1;
+            }
+        }
         Some(nb)
     }
 
@@ -384,7 +476,7 @@ impl IncrementalStq {
             .map(|&i| {
                 let i = i as usize;
                 let d = self.density[i];
-                let peak = self.neighbours[i * kk..i * kk + k].iter().all(|&j| d >= self.density[j as usize]);
+                let peak = self.neighbours[i * kk..i * kk + k].iter().all(|&(_, j)| d >= self.density[j as usize]);
                 (d >= threshold, peak)
             })
             .collect();
@@ -405,43 +497,4 @@ impl IncrementalStq {
 /// `d2` is far below the margin).
 fn kth_ball_radius(kth: f32) -> f64 {
     (kth as f64).sqrt() * (1.0 + 1e-6) + 1e-9
-}
-
-/// The newcomers in the 27 cells around one survivor cell, looked up once for all of the
-/// cell's survivors.
-struct Neighbourhood<'a> {
-    centre: Cell,
-    cells: [&'a [Entry]; 27],
-}
-
-impl<'a> Neighbourhood<'a> {
-    fn of(grid: &'a PointGrid, centre: Cell) -> Self {
-        let mut cells: [&'a [Entry]; 27] = [&[]; 27];
-        for (slot, cell) in cells.iter_mut().enumerate() {
-            let (dx, dy, dz) = (slot as i32 / 9 - 1, slot as i32 / 3 % 3 - 1, slot as i32 % 3 - 1);
-            *cell = grid.points_of_cell(&[centre[0] + dx, centre[1] + dy, centre[2] + dz]);
-        }
-        Neighbourhood { centre, cells }
-    }
-
-    /// Whether the inclusive cell box lies within the 27 cells.
-    fn covers(&self, lo: Cell, hi: Cell) -> bool {
-        (0..3).all(|a| lo[a] >= self.centre[a] - 1 && hi[a] <= self.centre[a] + 1)
-    }
-
-    /// Calls `f` with the newcomers of each cell of a box that [`Self::covers`] accepts.
-    fn each_in_box(&self, lo: Cell, hi: Cell, mut f: impl FnMut(&[Entry])) {
-        let c = self.centre;
-        for x in lo[0]..=hi[0] {
-            for y in lo[1]..=hi[1] {
-                for z in lo[2]..=hi[2] {
-                    let slot = ((x - c[0] + 1) * 9 + (y - c[1] + 1) * 3 + (z - c[2] + 1)) as usize;
-                    let list = self.cells[slot];
-                    if !list.is_empty() {
-                        f(list);
-                    }
-                }
-            }
-        }
-    }
 }
