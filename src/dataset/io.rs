@@ -71,10 +71,22 @@ impl PartWriter {
 
     /// As [`PartWriter::create`], with the sizes of the spec's `"size": "any"` columns.
     pub fn create_sized(path: &Path, spec: &DatasetSpec, sizes: &[(&str, i32)], row_group_rows: usize) -> Result<Self> {
+        Self::create_with(path, spec, sizes, &[], row_group_rows)
+    }
+
+    /// As [`PartWriter::create_sized`], also writing the optional columns of the settings in
+    /// `optional` (see [`DatasetSpec::arrow_schema_with`]).
+    pub fn create_with(
+        path: &Path,
+        spec: &DatasetSpec,
+        sizes: &[(&str, i32)],
+        optional: &[&str],
+        row_group_rows: usize,
+    ) -> Result<Self> {
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         }
-        let schema = spec.arrow_schema_sized(sizes);
+        let schema = spec.arrow_schema_with(sizes, optional);
         if schema
             .fields()
             .iter()

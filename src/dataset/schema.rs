@@ -30,6 +30,10 @@ pub struct ColumnSpec {
     pub data_type: DataType,
     pub nullable: bool,
     pub description: String,
+    /// The setting that writes this column (`"optional": "render.feature_maps"` in the
+    /// schema file): without it the column is absent, so files written at the defaults keep
+    /// the bytes they had before the column existed. Columns of one setting come together.
+    pub optional: Option<String>,
 }
 
 #[derive(Debug, Clone)]
@@ -49,11 +53,19 @@ impl DatasetSpec {
         self.arrow_schema_sized(&[])
     }
 
-    /// The Arrow schema with the sizes of `"size": "any"` columns filled in.
+    /// The Arrow schema with the sizes of `"size": "any"` columns filled in (optional columns
+    /// left out).
     pub fn arrow_schema_sized(&self, sizes: &[(&str, i32)]) -> Arc<Schema> {
+        self.arrow_schema_with(sizes, &[])
+    }
+
+    /// As [`DatasetSpec::arrow_schema_sized`], with the optional columns of the settings in
+    /// `optional` (e.g. `render.feature_maps`).
+    pub fn arrow_schema_with(&self, sizes: &[(&str, i32)], optional: &[&str]) -> Arc<Schema> {
         let fields: Vec<Field> = self
             .columns
             .iter()
+            .filter(|c| c.optional.as_deref().is_none_or(|o| optional.contains(&o)))
             .map(|c| {
                 let t = match (&c.data_type, sizes.iter().find(|(n, _)| *n == c.name)) {
                     (DataType::FixedSizeList(item, ANY_SIZE), Some(&(_, n))) => {
@@ -78,6 +90,24 @@ impl DatasetSpec {
     pub fn check(&self, schema: &Schema, file: &str) -> Result<()> {
         for col in &self.columns {
             let Ok(field) = schema.field_with_name(&col.name) else {
+                if let Some(setting) = &col.optional {
+                    // Absent with its setting off; but a setting's columns come together.
+                    if let Some(other) = self
+                        .columns
+                        .iter()
+                        .find(|c| c.optional.as_ref() == Some(setting) && schema.field_with_name(&c.name).is_ok())
+                    {
+                        bail!(
+                            "{file}: column '{}' is there but '{}' is missing (both are written when {setting} \
+                             is on; dataset {} schema v{})",
+                            other.name,
+                            col.name,
+                            self.dataset,
+                            self.version
+                        );
+                    }
+                    continue;
+                }
                 bail!("{file}: missing column '{}' (dataset {} schema v{})", col.name, self.dataset, self.version);
             };
             if !same_type(field.data_type(), &col.data_type) {
@@ -225,6 +255,11 @@ fn parse_column(v: &Value, at: &str) -> Result<ColumnSpec> {
         data_type: parse_type(t, &at)?,
         nullable: v.get("nullable").and_then(Value::as_bool).ok_or_else(|| anyhow!("{at}: needs 'nullable'"))?,
         description: v.get("description").and_then(Value::as_str).unwrap_or_default().to_string(),
+        optional: match v.get("optional") {
+            None => None,
+            Some(Value::String(s)) => Some(s.clone()),
+            Some(_) => bail!("{at}: 'optional' names the setting that writes the column (a string)"),
+        },
     })
 }
 
