@@ -49,7 +49,9 @@ impl ShardContext<'_> {
 /// those are listed after the main input and fingerprinted like it.
 pub trait Stage: Sync {
     fn name(&self) -> StageName;
-    fn inputs(&self) -> &'static [&'static str];
+    /// The datasets read, main input first; a setting may add a context input (`render`
+    /// reads `feature_cloud` only with `render.feature_maps`).
+    fn inputs(&self, cfg: &PipelineConfig) -> &'static [&'static str];
     fn output(&self) -> &'static str;
     /// The configuration this stage's output depends on (hashed into the manifest).
     fn config(&self, cfg: &PipelineConfig) -> serde_json::Value;
@@ -198,7 +200,7 @@ pub fn preflight(stages: &[&dyn Stage], cfg: &PipelineConfig, root: &Path, opts:
     for stage in stages {
         stage.preflight(cfg).with_context(|| format!("stage {}", stage.name().as_str()))?;
         check_shard_count(*stage, root, shards, opts)?;
-        for &name in stage.inputs() {
+        for &name in stage.inputs(cfg) {
             if produced.contains(&name) {
                 continue;
             }
@@ -245,7 +247,7 @@ fn run_stage_unchecked(
         tool_version: env!("CARGO_PKG_VERSION").to_string(),
         shards,
         config: stage.config(cfg),
-        inputs: stage.inputs().iter().map(|s| s.to_string()).collect(),
+        inputs: stage.inputs(cfg).iter().map(|s| s.to_string()).collect(),
         parts: BTreeMap::new(),
     };
     let mut outcomes = Vec::new();
@@ -253,7 +255,7 @@ fn run_stage_unchecked(
         let mut inputs = Vec::new();
         let mut entries = Vec::new();
         let mut shas = Vec::new();
-        for &name in stage.inputs() {
+        for &name in stage.inputs(cfg) {
             let m = input_manifest(stage, root, name)?;
             let entry = m.part(shard, shards).ok_or_else(|| {
                 anyhow!(

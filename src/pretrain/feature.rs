@@ -76,12 +76,6 @@ pub struct FeatureLoss {
     pub data: FeatureSet,
 }
 
-/// A camera of the same pose and field of view at `side × side` pixels.
-fn resized(c: &SplatCamera, side: u32) -> SplatCamera {
-    let (sx, sy) = (side as f32 / c.width as f32, side as f32 / c.height as f32);
-    SplatCamera { fx: c.fx * sx, fy: c.fy * sy, cx: c.cx * sx, cy: c.cy * sy, width: side, height: side, ..*c }
-}
-
 impl FeatureLoss {
     /// Trainable copies of `fusion` and `volume`; `data` read by [`load`].
     #[allow(clippy::too_many_arguments)]
@@ -131,7 +125,7 @@ impl FeatureLoss {
             // φg1: CLIP on I_g rendered at its input size (square, the same field of view),
             // normalised as CLIPImageProcessor does.
             let side = self.clip.config.image;
-            let rgb = splat_render(packed, &resized(camera, side as u32), splat)?.narrow(2, 0, 3)?;
+            let rgb = splat_render(packed, &camera.resized(side as u32), splat)?.narrow(2, 0, 3)?;
             let mean = Tensor::new(&CLIP_MEAN, &Device::Cpu)?.reshape((3, 1, 1))?;
             let std = Tensor::new(&CLIP_STD, &Device::Cpu)?.reshape((3, 1, 1))?;
             let pixels = rgb.permute((2, 0, 1))?.broadcast_sub(&mean)?.broadcast_div(&std)?.unsqueeze(0)?;
@@ -139,7 +133,7 @@ impl FeatureLoss {
             // F_g: the feature Gaussians, the image Gaussians' geometry with M's descriptors.
             let d = s.descriptors.dim(1)?;
             let fpacked = Tensor::cat(&[&packed.narrow(1, 0, GEOMETRY)?, &s.descriptors], 1)?;
-            let f = splat_render(&fpacked, &resized(camera, self.feature_size as u32), splat)?.narrow(2, 0, d)?;
+            let f = splat_render(&fpacked, &camera.resized(self.feature_size as u32), splat)?.narrow(2, 0, d)?;
             maps = Some(f.permute((2, 0, 1))?.unsqueeze(0)?.contiguous()?);
         }
         if self.branches != Branches::Image {

@@ -170,7 +170,7 @@ impl Stage for EncodeStage {
     fn name(&self) -> StageName {
         StageName::Encode
     }
-    fn inputs(&self) -> &'static [&'static str] {
+    fn inputs(&self, _cfg: &PipelineConfig) -> &'static [&'static str] {
         &["trajectories"]
     }
     fn output(&self) -> &'static str {

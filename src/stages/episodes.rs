@@ -191,7 +191,7 @@ impl Stage for EpisodesStage {
     fn name(&self) -> StageName {
         StageName::Episodes
     }
-    fn inputs(&self) -> &'static [&'static str] {
+    fn inputs(&self, _cfg: &PipelineConfig) -> &'static [&'static str] {
         &[]
     }
     fn output(&self) -> &'static str {

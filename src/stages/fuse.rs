@@ -111,9 +111,7 @@ impl FuseConfig {
         if self.views == 0 {
             bail!("fuse.views must be at least 1");
         }
-        if self.descriptor_neighbours == 0 {
-            bail!("fuse.descriptor_neighbours must be at least 1");
-        }
+        self.descriptor_settings().check()?;
         if self.image_size == 1 {
             bail!("fuse.image_size must be 0 (the encoder's input size) or at least 2 pixels");
         }
@@ -152,6 +150,12 @@ impl FuseConfig {
         }
     }
 
+    /// How feature Gaussians read their descriptors off M_t: the one definition `fuse`'s F_g
+    /// and `render`'s feature maps share.
+    pub fn descriptor_settings(&self) -> DescriptorSettings {
+        DescriptorSettings { neighbours: self.descriptor_neighbours, radius: self.volume.query_radius }
+    }
+
     fn uses_splat(&self) -> bool {
         self.branches != Branches::Feature
     }
@@ -167,7 +171,7 @@ impl Stage for FuseStage {
     fn name(&self) -> StageName {
         StageName::Fuse
     }
-    fn inputs(&self) -> &'static [&'static str] {
+    fn inputs(&self, _cfg: &PipelineConfig) -> &'static [&'static str] {
         &["gaussians", "trajectories", "feature_cloud", "episodes"]
     }
     fn output(&self) -> &'static str {
@@ -272,7 +276,7 @@ impl Stage for FuseStage {
             // M_t's KD-tree and the feature Gaussians, once for all the step's candidates.
             let index = CloudIndex::new(m);
             let fg = if f.uses_splat() {
-                feature_gaussians(&g, &index, f.descriptor_neighbours, f.volume.query_radius)
+                f.descriptor_settings().feature_gaussians(&g, &index)
             } else {
                 Gaussians::default()
             };
@@ -501,6 +505,33 @@ impl Fuser<'_> {
         let futures = self.net.future_nodes(&views)?.to_vec2::<f32>()?;
         let views = views.flatten_from(1)?.to_vec2::<f32>()?;
         Ok(Fused { futures, views })
+    }
+}
+
+/// How a feature Gaussian's descriptor is read off M_t (see [`descriptors`]):
+/// `fuse.descriptor_neighbours` nearest points within `fuse.volume.query_radius` (the volume
+/// branch's R). `fuse` splats them into F_g, `render` into its feature maps.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct DescriptorSettings {
+    pub neighbours: usize,
+    /// Metres.
+    pub radius: f64,
+}
+
+impl DescriptorSettings {
+    pub fn check(&self) -> Result<()> {
+        if self.neighbours == 0 {
+            bail!("fuse.descriptor_neighbours must be at least 1");
+        }
+        if !(self.radius.is_finite() && self.radius > 0.0) {
+            bail!("fuse.volume.query_radius must be a positive number of metres (got {})", self.radius);
+        }
+        Ok(())
+    }
+
+    /// [`feature_gaussians`] with these settings.
+    pub fn feature_gaussians(&self, g: &Gaussians, index: &CloudIndex) -> Gaussians {
+        feature_gaussians(g, index, self.neighbours, self.radius)
     }
 }
 

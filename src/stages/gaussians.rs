@@ -22,7 +22,7 @@ impl Stage for GaussiansStage {
     fn name(&self) -> StageName {
         StageName::Gaussians
     }
-    fn inputs(&self) -> &'static [&'static str] {
+    fn inputs(&self, _cfg: &PipelineConfig) -> &'static [&'static str] {
         &["primitives"]
     }
     fn output(&self) -> &'static str {

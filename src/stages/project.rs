@@ -130,7 +130,7 @@ impl Stage for ProjectStage {
     fn name(&self) -> StageName {
         StageName::Project
     }
-    fn inputs(&self) -> &'static [&'static str] {
+    fn inputs(&self, _cfg: &PipelineConfig) -> &'static [&'static str] {
         &["trajectories"]
     }
     fn output(&self) -> &'static str {

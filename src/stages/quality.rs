@@ -88,7 +88,7 @@ impl Stage for QualityStage {
     fn name(&self) -> StageName {
         StageName::Quality
     }
-    fn inputs(&self) -> &'static [&'static str] {
+    fn inputs(&self, _cfg: &PipelineConfig) -> &'static [&'static str] {
         &["renders"]
     }
     fn output(&self) -> &'static str {

@@ -267,7 +267,7 @@ impl Stage for RenderStage {
     fn name(&self) -> StageName {
         StageName::Render
     }
-    fn inputs(&self) -> &'static [&'static str] {
+    fn inputs(&self, _cfg: &PipelineConfig) -> &'static [&'static str] {
         &["gaussians", "trajectories"]
     }
     fn output(&self) -> &'static str {

@@ -23,7 +23,7 @@ impl Stage for SimulateStage {
     fn name(&self) -> StageName {
         StageName::Simulate
     }
-    fn inputs(&self) -> &'static [&'static str] {
+    fn inputs(&self, _cfg: &PipelineConfig) -> &'static [&'static str] {
         &["episodes"]
     }
     fn output(&self) -> &'static str {

@@ -39,7 +39,7 @@ impl Stage for StqStage {
     fn name(&self) -> StageName {
         StageName::Stq
     }
-    fn inputs(&self) -> &'static [&'static str] {
+    fn inputs(&self, _cfg: &PipelineConfig) -> &'static [&'static str] {
         &["point_cloud", "trajectories"]
     }
     fn output(&self) -> &'static str {

@@ -19,7 +19,7 @@ impl Stage for TargetsStage {
     fn name(&self) -> StageName {
         StageName::Targets
     }
-    fn inputs(&self) -> &'static [&'static str] {
+    fn inputs(&self, _cfg: &PipelineConfig) -> &'static [&'static str] {
         &["renders"]
     }
     fn output(&self) -> &'static str {

@@ -144,6 +144,21 @@ impl SplatCamera {
         }
     }
 
+    /// The same pose and field of view at `side × side` pixels: the intrinsics scaled by
+    /// side / width and side / height (a feature map's camera).
+    pub fn resized(&self, side: u32) -> SplatCamera {
+        let (sx, sy) = (side as f32 / self.width as f32, side as f32 / self.height as f32);
+        SplatCamera {
+            fx: self.fx * sx,
+            fy: self.fy * sy,
+            cx: self.cx * sx,
+            cy: self.cy * sy,
+            width: side,
+            height: side,
+            ..*self
+        }
+    }
+
     pub fn tiles(&self) -> (u32, u32) {
         (self.width.div_ceil(TILE_SIZE), self.height.div_ceil(TILE_SIZE))
     }
