@@ -453,6 +453,9 @@ impl PipelineConfig {
         if !(r.alpha_max > 0.0 && r.alpha_max < 1.0) {
             bail!("render.alpha_max must be in (0, 1) (got {})", r.alpha_max);
         }
+        if r.feature_map_size == 0 || r.feature_map_size > 8192 {
+            bail!("render.feature_map_size must be in 1..=8192 pixels (got {})", r.feature_map_size);
+        }
         Ok(())
     }
 

@@ -1,17 +1,27 @@
 //! `render` stage (`gaussians`, with the candidates and cameras of `trajectories` →
 //! `renders`): at every step, splats the step's Gaussians at each candidate waypoint (and
-//! optional random targets, supp. B.2) and renders the world's ground truth there.
+//! optional random targets, supp. B.2) and renders the world's ground truth there. With
+//! `render.feature_maps` it reads `feature_cloud` too and splats, at every rendered view, the
+//! step's feature Gaussians (the Gaussians carrying descriptors read off M_t, as `fuse` builds
+//! them) into a feature map of `render.feature_map_size`² pixels.
+//!
+//! Cost of the feature maps: 4·D·side² bytes per view (D the feature cloud's width: 768 ×
+//! 14² × 4 = 602 kB per view for ViT-B/16's hidden tokens at the default side, against 602 kB
+//! for the 224² rgb), linear in the number of views; per step the descriptors are computed
+//! once from M_t (one nearest-neighbour query per Gaussian, as `fuse` does), and a batch of
+//! targets holds its views' maps until it is written.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::Instant;
 
-use anyhow::{anyhow, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use arrow::array::{ArrayRef, Float32Array, RecordBatch, StringArray, UInt32Array, UInt8Array};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::dataset::arrays::{fixed_size_list, list, spec_type};
+use crate::dataset::feature_cloud::{EpisodeCloud, FeatureCloud, FeatureCloudEpisodes};
 use crate::dataset::gaussians::decode_gaussians;
 use crate::dataset::intervals::for_each_step;
 use crate::dataset::trajectories::{read_step_context, StepContext};
@@ -22,6 +32,7 @@ use crate::pipeline::{seeded_rng, PipelineConfig, ShardContext, ShardOutput, Sta
 use crate::progress::Progress;
 use crate::render::splat::gpu::GpuOptions;
 use crate::render::splat::{DeviceChoice, Gaussians, SplatCamera, SplatImage, SplatSettings, Splatter};
+use crate::render::volume::CloudIndex;
 use crate::world::{CaptureWorld, World, Worlds};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -53,6 +64,16 @@ pub struct RenderConfig {
     /// auto (a hardware GPU when there is one, else the CPU), cpu or gpu (any wgpu
     /// adapter, software included). GPU and CPU agree to 1e-5, not bit for bit.
     pub device: DeviceChoice,
+    /// Also splat a feature map at every rendered view, from the step's feature Gaussians:
+    /// its Gaussians carrying descriptors read off M_t as `fuse` reads them (the
+    /// `fuse.descriptor_neighbours` nearest points within `fuse.volume.query_radius`). Needs
+    /// the `encode` stage (`feature_cloud`) before `render`. Stored in `feature_map`, side ×
+    /// side × D channel-last; 4·D·side² bytes per view (768 × 14² × 4 = 602 kB at ViT-B/16).
+    pub feature_maps: bool,
+    /// Side in pixels of the stored feature maps, splatted at that size directly (the view's
+    /// camera with its intrinsics scaled to side × side). 14: CLIP ViT-B/16's patch grid at
+    /// 224. At least 1.
+    pub feature_map_size: u32,
 }
 
 impl Default for RenderConfig {
@@ -64,8 +85,48 @@ impl Default for RenderConfig {
             alpha_max: 0.999,
             timing: false,
             device: DeviceChoice::Auto,
+            feature_maps: false,
+            feature_map_size: 14,
         }
     }
+}
+
+impl RenderConfig {
+    /// The optional `renders` columns this configuration writes.
+    fn optional_columns(&self) -> &'static [&'static str] {
+        if self.feature_maps {
+            &["render.feature_maps"]
+        } else {
+            &[]
+        }
+    }
+}
+
+/// The inputs of `render`: `feature_cloud` joins them with `render.feature_maps`.
+const INPUTS: &[&str] = &["gaussians", "trajectories"];
+const INPUTS_WITH_FEATURES: &[&str] = &["gaussians", "trajectories", "feature_cloud"];
+
+/// Checks what `render.feature_maps` needs of the pipeline: the `encode` stage before
+/// `render` (the feature cloud) and the descriptor settings it shares with `fuse`.
+pub fn check_feature_maps(cfg: &PipelineConfig) -> Result<()> {
+    if !cfg.render.feature_maps {
+        return Ok(());
+    }
+    let stages = &cfg.pipeline.stages;
+    let at = |n: StageName| stages.iter().position(|&s| s == n);
+    match (at(StageName::Encode), at(StageName::Render)) {
+        (None, _) => bail!(
+            "render.feature_maps = true splats descriptors read off the feature cloud, but pipeline.stages has no \
+             \"encode\" stage (it writes feature_cloud): add \"encode\" before \"render\", or set \
+             render.feature_maps = false"
+        ),
+        (Some(e), Some(r)) if e > r => bail!(
+            "render.feature_maps = true reads feature_cloud, but pipeline.stages lists \"encode\" after \"render\": \
+             list it before"
+        ),
+        _ => {}
+    }
+    cfg.fuse.descriptor_settings().check().context("render.feature_maps")
 }
 
 pub struct RenderStage;
@@ -211,6 +272,8 @@ struct TargetBatch<'a> {
     gaussians: &'a Gaussians,
     world: &'a World,
     step: &'a StepContext,
+    /// With `render.feature_maps`: the step's feature Gaussians and the maps' side.
+    features: Option<(&'a Gaussians, u32)>,
 }
 
 impl TargetBatch<'_> {
@@ -233,12 +296,22 @@ impl TargetBatch<'_> {
         let started = Instant::now();
         let mut images = self.splatter.render_views(g, &cams, self.settings)?.into_iter();
         let ms = started.elapsed().as_secs_f64() * 1e3 / cams.len() as f64;
+        // Feature maps: the same views, their intrinsics scaled to side × side (after the
+        // timing: render_ms stays the image's time).
+        let mut maps = match self.features {
+            Some((fg, side)) => {
+                let small: Vec<SplatCamera> = cams.iter().map(|c| c.resized(side)).collect();
+                Some(self.splatter.render_views(fg, &small, self.settings)?.into_iter())
+            }
+            None => None,
+        };
         let mut rows = RowBuilder::default();
         for (t, mut target) in targets.into_iter().enumerate() {
             // A recorded target has one view: its recording moves into the row.
             let mut recorded = target.recorded.take();
             for (view, pose) in &target.views {
                 let img = images.next().expect("one image per camera");
+                let map = maps.as_mut().map(|m| m.next().expect("one feature map per camera"));
                 let (view_intr, gt) = match recorded.take() {
                     Some((i, v)) => (i, v),
                     None => (intr, self.world.render_view(pose, &intr, cfg.camera.max_depth)?),
@@ -254,6 +327,7 @@ impl TargetBatch<'_> {
                     gt,
                     g.len() as u32,
                     cfg.render.timing.then_some(ms as f32),
+                    map.as_ref(),
                 );
             }
         }
@@ -267,13 +341,18 @@ impl Stage for RenderStage {
     fn name(&self) -> StageName {
         StageName::Render
     }
-    fn inputs(&self, _cfg: &PipelineConfig) -> &'static [&'static str] {
-        &["gaussians", "trajectories"]
+    fn inputs(&self, cfg: &PipelineConfig) -> &'static [&'static str] {
+        if cfg.render.feature_maps {
+            INPUTS_WITH_FEATURES
+        } else {
+            INPUTS
+        }
     }
     fn output(&self) -> &'static str {
         "renders"
     }
     fn preflight(&self, cfg: &PipelineConfig) -> Result<()> {
+        check_feature_maps(cfg)?;
         // `gpu` must find an adapter now, not after the CPU stages before it; `auto` falls
         // back to the CPU by design.
         if cfg.render.device == DeviceChoice::Gpu {
@@ -289,6 +368,19 @@ impl Stage for RenderStage {
         // Ground truth comes from the world: its scenes and camera are inputs too.
         let mut c =
             serde_json::json!({ "render": cfg.render, "camera": cfg.camera, "world": crate::world::world_config(cfg) });
+        // The feature-map settings join the configuration only when on, so a run without
+        // them keeps the configuration (and the cache key) it had before they existed.
+        if let Some(r) = c["render"].as_object_mut() {
+            r.remove("feature_maps");
+            r.remove("feature_map_size");
+        }
+        if cfg.render.feature_maps {
+            c["feature_maps"] = serde_json::json!({
+                "size": cfg.render.feature_map_size,
+                "width": cfg.encoder.feature_size(),
+                "descriptors": cfg.fuse.descriptor_settings(),
+            });
+        }
         // Learned Gaussians are regressed here: the weights (path and sha256, or the seed)
         // are this dataset's input. Analytic runs keep the configuration they had.
         if let Ok(Some(w)) = cfg.gaussians.learned_weights() {
@@ -305,7 +397,25 @@ impl Stage for RenderStage {
         let settings = SplatSettings { alpha_max: cfg.render.alpha_max, ..SplatSettings::default() };
         let splatter = Splatter::select(cfg.render.device, &GpuOptions::default())?;
         let spec = dataset::spec("renders")?;
-        let mut writer = PartWriter::create(&ctx.output, spec, 64)?;
+        let side = cfg.render.feature_map_size;
+        let width = cfg.encoder.feature_size();
+        let map_len = i32::try_from(width as u64 * side as u64 * side as u64).ok().filter(|&n| n > 0);
+        let map_len = match (cfg.render.feature_maps, map_len) {
+            (false, _) => 0,
+            (true, Some(n)) => n,
+            (true, None) => bail!(
+                "render.feature_map_size {side}: a {side} x {side} x {width} feature map does not fit one row \
+                 (at most 2^31 values)"
+            ),
+        };
+        let mut writer =
+            PartWriter::create_with(&ctx.output, spec, &[("feature_map", map_len)], cfg.render.optional_columns(), 64)?;
+        let mut features = if cfg.render.feature_maps {
+            check_feature_maps(cfg)?;
+            Some(StepFeatures::open(ctx.input(2), width, cfg)?)
+        } else {
+            None
+        };
         let mut worlds = Worlds::new(cfg);
         let mut progress =
             Progress::new(format!("render {}/{}", ctx.shard, ctx.shards), contexts.len() as u64, "steps");
@@ -322,7 +432,19 @@ impl Stage for RenderStage {
                 .map_err(|e| anyhow!("{}: episode {id}: ground truth: {e:#}", traj_path.display()))?;
             let visited: Vec<[f64; 3]> =
                 contexts.range((id.to_string(), 0)..=(id.to_string(), step)).map(|(_, s)| s.agent_position).collect();
-            let batch = TargetBatch { cfg, splatter: &splatter, settings: &settings, gaussians: &g, world, step: sc };
+            let fg = match features.as_mut() {
+                Some(f) => Some(f.step(&g, id, step)?),
+                None => None,
+            };
+            let batch = TargetBatch {
+                cfg,
+                splatter: &splatter,
+                settings: &settings,
+                gaussians: &g,
+                world,
+                step: sc,
+                features: fg.as_ref().map(|fg| (fg, side)),
+            };
             let targets = targets(cfg, sc, &visited);
             let mut first = targets.len() as u32;
             views_done += batch.render(targets, 0, &mut writer)?;
@@ -344,6 +466,56 @@ impl Stage for RenderStage {
         progress.finish();
         let info = writer.finish()?;
         Ok(ShardOutput { info, stats: [("views".to_string(), views_done)].into(), device: Some(splatter.describe()) })
+    }
+}
+
+/// The feature Gaussians of each step, from a `feature_cloud` part read alongside the
+/// `gaussians` part (episode by episode, M_t grown step by step, as `fuse` reads it).
+struct StepFeatures {
+    clouds: FeatureCloudEpisodes,
+    path: std::path::PathBuf,
+    width: usize,
+    descriptors: super::fuse::DescriptorSettings,
+    /// The episode being rendered: its whole cloud, and M_t of the last step asked for.
+    episode: Option<(String, EpisodeCloud, FeatureCloud)>,
+}
+
+impl StepFeatures {
+    fn open(path: &std::path::Path, width: usize, cfg: &PipelineConfig) -> Result<StepFeatures> {
+        Ok(StepFeatures {
+            clouds: FeatureCloudEpisodes::open(path)?,
+            path: path.to_path_buf(),
+            width,
+            descriptors: cfg.fuse.descriptor_settings(),
+            episode: None,
+        })
+    }
+
+    /// The feature Gaussians of step `step` of episode `id`: `g` carrying descriptors of M_t.
+    fn step(&mut self, g: &Gaussians, id: &str, step: u32) -> Result<Gaussians> {
+        if self.episode.as_ref().is_none_or(|(e, _, _)| e != id) {
+            let whole = self.clouds.episode(id)?;
+            let m = FeatureCloud { width: whole.cloud.width, ..FeatureCloud::default() };
+            self.episode = Some((id.to_string(), whole, m));
+        }
+        let (_, whole, m) = self.episode.as_mut().expect("just read");
+        whole.grow_to(m, step);
+        if m.is_empty() {
+            bail!(
+                "{}: no feature-cloud rows of episode {id} at or before step {step} (render.feature_maps needs M_t)",
+                self.path.display()
+            );
+        }
+        if m.width != self.width {
+            bail!(
+                "{}: the feature cloud holds {}-wide features but the encoder settings give {} \
+                 (encoder.patch_features with the encoder's model): rerun encode",
+                self.path.display(),
+                m.width,
+                self.width
+            );
+        }
+        Ok(self.descriptors.feature_gaussians(g, &CloudIndex::new(m)))
     }
 }
 
@@ -369,6 +541,9 @@ struct RowBuilder {
     n_gaussians: Vec<u32>,
     render_ms: Vec<Option<f32>>,
     nearest: Vec<f32>,
+    /// Feature maps, row after row (render.feature_maps; empty otherwise), and their shape.
+    feature_maps: Vec<f32>,
+    feature_shape: Option<(u32, u32)>,
 }
 
 impl RowBuilder {
@@ -385,6 +560,7 @@ impl RowBuilder {
         gt: crate::sim::View,
         n: u32,
         ms: Option<f32>,
+        map: Option<&SplatImage>,
     ) {
         self.ids.push(sc.episode_id.clone());
         self.scenes.push(sc.scene_id.clone());
@@ -405,6 +581,11 @@ impl RowBuilder {
         self.n_gaussians.push(n);
         self.render_ms.push(ms);
         self.nearest.push(t.nearest_visited as f32);
+        if let Some(m) = map {
+            // The splat's own layout: row-major H × W × D.
+            self.feature_maps.extend(&m.colour);
+            self.feature_shape = Some((m.width, m.channels as u32));
+        }
     }
 
     fn finish(self, schema: arrow::datatypes::SchemaRef) -> Result<RecordBatch> {
@@ -438,6 +619,15 @@ impl RowBuilder {
             Arc::new(Float32Array::from(self.render_ms)),
             f(self.nearest),
         ];
+        let mut columns = columns;
+        // The optional columns are in the writer's schema when render.feature_maps is on.
+        if let Ok(field) = schema.field_with_name("feature_map") {
+            let n = self.ids.len();
+            let (side, width) = self.feature_shape.unwrap_or_default();
+            columns.push(fixed_size_list(field.data_type(), f(self.feature_maps))?);
+            columns.push(u(vec![side; n]));
+            columns.push(u(vec![width; n]));
+        }
         Ok(RecordBatch::try_new(schema, columns)?)
     }
 }
