@@ -131,6 +131,16 @@ impl PointGrid {
         let mut shell: Vec<(f64, Cell)> = Vec::with_capacity(26);
         let mut r = 0i32;
         loop {
+            if r > 0 && 24 * (r as i64) * (r as i64) > self.cells.len() as i64 {
+                // The shell has more cells than the grid holds (a point far from the rest, or
+                // cells far smaller than its K-th distance): offer every cell not scanned yet.
+                for (cell, list) in &self.cells {
+                    if (0..3).any(|a| (cell[a] - c[a]).abs() >= r) {
+                        offer(list, p, me, k, &mut best);
+                    }
+                }
+                return best;
+            }
             if r == 0 {
                 self.scan(c, p, me, k, &mut best);
             } else {
@@ -357,7 +367,10 @@ mod tests {
         for _ in 0..10 {
             points.push([0, 1, 2].map(|_| rng.random_range(-1.5f32..1.5)));
         }
-        for edge in [0.025, 0.05, 0.2, 0.7, 50.0] {
+        for _ in 0..3 {
+            points.push([0, 1, 2].map(|_| rng.random_range(-30.0f32..30.0)));
+        }
+        for edge in [0.002, 0.025, 0.05, 0.2, 0.7, 50.0] {
             let mut grid = PointGrid::new(edge);
             for (i, p) in points.iter().enumerate() {
                 grid.insert(i as u32, p);
