@@ -221,3 +221,38 @@ impl FeatureCloudEpisodes {
         }
     }
 }
+
+/// M_t step by step, for a stage that walks its main input episode by episode and step by
+/// step in order: the part read one episode at a time ([`FeatureCloudEpisodes`]) and each
+/// episode's M_t grown in place ([`EpisodeCloud::grow_to`]) instead of copied at every step.
+pub struct StepClouds {
+    episodes: FeatureCloudEpisodes,
+    /// The episode being walked: its whole cloud, M_t of the last step asked for, that step.
+    current: Option<(String, EpisodeCloud, FeatureCloud, u32)>,
+}
+
+impl StepClouds {
+    pub fn open(part: &Path) -> Result<StepClouds> {
+        Ok(StepClouds { episodes: FeatureCloudEpisodes::open(part)?, current: None })
+    }
+
+    /// M_t of step `step` of `episode` (empty when the episode has no rows that early).
+    /// Episodes come in ascending episode_id order, an episode's steps in ascending order.
+    pub fn at(&mut self, episode: &str, step: u32) -> Result<&FeatureCloud> {
+        if self.current.as_ref().is_none_or(|(e, ..)| e != episode) {
+            let whole = self.episodes.episode(episode)?;
+            let m = FeatureCloud { width: whole.cloud.width, ..FeatureCloud::default() };
+            self.current = Some((episode.to_string(), whole, m, step));
+        }
+        let (_, whole, m, last) = self.current.as_mut().expect("just read");
+        if step < *last {
+            bail!(
+                "{}: episode {episode}: step {step} asked for after step {last} (M_t only grows)",
+                self.episodes.part.display()
+            );
+        }
+        *last = step;
+        whole.grow_to(m, step);
+        Ok(m)
+    }
+}

@@ -26,7 +26,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::dataset::arrays::{fixed_size_list, list, spec_type};
 use crate::dataset::episodes::read_episodes;
-use crate::dataset::feature_cloud::{FeatureCloud, FeatureCloudEpisodes};
+use crate::dataset::feature_cloud::StepClouds;
 use crate::dataset::intervals::for_each_step;
 use crate::dataset::trajectories::{decode_views, read_step_context, StepContext};
 use crate::dataset::{self, open_part, PartWriter};
@@ -233,7 +233,7 @@ impl Stage for FuseStage {
         let width = f.fusion.output as i32;
         let sizes = [("future", width), ("candidate_feature", enc.config.projection as i32)];
         let mut writer = PartWriter::create_sized(&ctx.output, spec, &sizes, 256)?;
-        let mut clouds = FeatureCloudEpisodes::open(cloud_path)?;
+        let mut clouds = StepClouds::open(cloud_path)?;
         let mut worlds = Worlds::new(cfg);
         let mut progress = Progress::new(format!("fuse {}/{}", ctx.shard, ctx.shards), contexts.len() as u64, "steps");
         let fuser = Fuser {
@@ -244,21 +244,12 @@ impl Stage for FuseStage {
             splatter: &splatter,
             settings: SplatSettings { alpha_max: cfg.render.alpha_max, ..SplatSettings::default() },
         };
-        // The episode being fused: its whole cloud, and M_t grown in place step by step.
-        let mut episode: Option<(String, crate::dataset::feature_cloud::EpisodeCloud, FeatureCloud)> = None;
         let (mut rows_done, mut views_done) = (0u64, 0u64);
         for_each_step(g_path, "gaussians", |id, step, batch| {
             let started = std::time::Instant::now();
             let g = super::render::step_gaussians(batch, g_path, learned.as_ref(), id, step)?;
             let sc = super::render::step_context(&contexts, id, step, g_path, traj_path)?;
-            if episode.as_ref().is_none_or(|(e, _, _)| e != id) {
-                let whole = clouds.episode(id)?;
-                let m = FeatureCloud { width: whole.cloud.width, ..FeatureCloud::default() };
-                episode = Some((id.to_string(), whole, m));
-            }
-            let (_, whole, m) = episode.as_mut().expect("just read");
-            whole.grow_to(m, step);
-            let m = &*m;
+            let m = clouds.at(id, step)?;
             if m.is_empty() && f.branches != Branches::Image {
                 bail!("{}: no feature-cloud rows of episode {id} at or before step {step}", cloud_path.display());
             }

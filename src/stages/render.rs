@@ -21,7 +21,7 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::dataset::arrays::{fixed_size_list, list, spec_type};
-use crate::dataset::feature_cloud::{EpisodeCloud, FeatureCloud, FeatureCloudEpisodes};
+use crate::dataset::feature_cloud::StepClouds;
 use crate::dataset::gaussians::decode_gaussians;
 use crate::dataset::intervals::for_each_step;
 use crate::dataset::trajectories::{read_step_context, StepContext};
@@ -410,12 +410,8 @@ impl Stage for RenderStage {
         };
         let mut writer =
             PartWriter::create_with(&ctx.output, spec, &[("feature_map", map_len)], cfg.render.optional_columns(), 64)?;
-        let mut features = if cfg.render.feature_maps {
-            check_feature_maps(cfg)?;
-            Some(StepFeatures::open(ctx.input(2), width, cfg)?)
-        } else {
-            None
-        };
+        let mut features =
+            if cfg.render.feature_maps { Some(StepFeatures::open(ctx.input(2), width, cfg)?) } else { None };
         let mut worlds = Worlds::new(cfg);
         let mut progress =
             Progress::new(format!("render {}/{}", ctx.shard, ctx.shards), contexts.len() as u64, "steps");
@@ -470,36 +466,27 @@ impl Stage for RenderStage {
 }
 
 /// The feature Gaussians of each step, from a `feature_cloud` part read alongside the
-/// `gaussians` part (episode by episode, M_t grown step by step, as `fuse` reads it).
+/// `gaussians` part (M_t grown step by step, as `fuse` reads it).
 struct StepFeatures {
-    clouds: FeatureCloudEpisodes,
+    clouds: StepClouds,
     path: std::path::PathBuf,
     width: usize,
     descriptors: super::fuse::DescriptorSettings,
-    /// The episode being rendered: its whole cloud, and M_t of the last step asked for.
-    episode: Option<(String, EpisodeCloud, FeatureCloud)>,
 }
 
 impl StepFeatures {
     fn open(path: &std::path::Path, width: usize, cfg: &PipelineConfig) -> Result<StepFeatures> {
         Ok(StepFeatures {
-            clouds: FeatureCloudEpisodes::open(path)?,
+            clouds: StepClouds::open(path)?,
             path: path.to_path_buf(),
             width,
             descriptors: cfg.fuse.descriptor_settings(),
-            episode: None,
         })
     }
 
     /// The feature Gaussians of step `step` of episode `id`: `g` carrying descriptors of M_t.
     fn step(&mut self, g: &Gaussians, id: &str, step: u32) -> Result<Gaussians> {
-        if self.episode.as_ref().is_none_or(|(e, _, _)| e != id) {
-            let whole = self.clouds.episode(id)?;
-            let m = FeatureCloud { width: whole.cloud.width, ..FeatureCloud::default() };
-            self.episode = Some((id.to_string(), whole, m));
-        }
-        let (_, whole, m) = self.episode.as_mut().expect("just read");
-        whole.grow_to(m, step);
+        let m = self.clouds.at(id, step)?;
         if m.is_empty() {
             bail!(
                 "{}: no feature-cloud rows of episode {id} at or before step {step} (render.feature_maps needs M_t)",
