@@ -24,9 +24,6 @@ pub struct PointGrid {
     cell: f64,
     cells: CellMap<Cell, Vec<Entry>>,
     len: usize,
-    /// The smallest and largest cell coordinates ever filled (removals do not shrink them).
-    lo: Cell,
-    hi: Cell,
 }
 
 impl PointGrid {
@@ -34,7 +31,7 @@ impl PointGrid {
     /// a few times the typical K-th neighbour distance is a good choice.
     pub fn new(cell: f64) -> Self {
         assert!(cell > 0.0 && cell.is_finite(), "grid cell edge must be positive");
-        PointGrid { cell, cells: CellMap::default(), len: 0, lo: [i32::MAX; 3], hi: [i32::MIN; 3] }
+        PointGrid { cell, cells: CellMap::default(), len: 0 }
     }
 
     pub fn cell_edge(&self) -> f64 {
@@ -88,12 +85,7 @@ impl PointGrid {
     }
 
     pub fn insert(&mut self, index: u32, p: &[f32; 3]) {
-        let c = self.cell_of(p);
-        for a in 0..3 {
-            self.lo[a] = self.lo[a].min(c[a]);
-            self.hi[a] = self.hi[a].max(c[a]);
-        }
-        self.cells.entry(c).or_default().push(Entry { index, p: *p });
+        self.cells.entry(self.cell_of(p)).or_default().push(Entry { index, p: *p });
         self.len += 1;
     }
 
@@ -162,34 +154,35 @@ impl PointGrid {
                 }
                 shell.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
                 for &(box_d2, cell) in &shell {
-                    // d2 rounds in f32: the margin keeps "farther" true for the computed values.
-                    if best.len() == k && box_d2 * (1.0 - 1e-5) > best[k - 1].0 as f64 {
+                    if beyond(box_d2, &best, k) {
                         break;
                     }
                     self.scan(cell, p, me, k, &mut best);
                 }
             }
-            // Every cell of the grid lies within the (2r+1)³ block: nothing is left out.
-            if (0..3).all(|a| c[a] - r <= self.lo[a] && self.hi[a] <= c[a] + r) {
+            if self.settled(p, c, r, &best, k) {
                 return best;
-            }
-            if best.len() == k {
-                // Every unscanned point lies outside the (2r+1)³ block of cells around c.
-                let gap = (0..3)
-                    .map(|a| {
-                        let lo = (c[a] - r) as f64 * self.cell;
-                        let hi = (c[a] + r + 1) as f64 * self.cell;
-                        (p[a] as f64 - lo).min(hi - p[a] as f64)
-                    })
-                    .fold(f64::INFINITY, f64::min)
-                    - 1e-9;
-                // d2 rounds in f32: a margin keeps "strictly closer" true for the computed values.
-                if gap > 0.0 && (best[k - 1].0 as f64) < gap * gap * (1.0 - 1e-5) {
-                    return best;
-                }
             }
             r += 1;
         }
+    }
+
+    /// Whether the k nearest in `best` are final once the (2r+1)³ block of cells around `c`
+    /// (`p`'s cell) has been scanned: the k-th is strictly closer than anything outside it.
+    fn settled(&self, p: &[f32; 3], c: Cell, r: i32, best: &[(f32, u32)], k: usize) -> bool {
+        if best.len() < k {
+            return false;
+        }
+        let gap = (0..3)
+            .map(|a| {
+                let lo = (c[a] - r) as f64 * self.cell;
+                let hi = (c[a] + r + 1) as f64 * self.cell;
+                (p[a] as f64 - lo).min(hi - p[a] as f64)
+            })
+            .fold(f64::INFINITY, f64::min)
+            - 1e-9;
+        // d2 rounds in f32: a margin keeps "strictly closer" true for the computed values.
+        gap > 0.0 && (best[k - 1].0 as f64) < gap * gap * (1.0 - 1e-5)
     }
 
     /// Squared distance from `p` to the box of `cell`, less a margin for the rounding of
@@ -224,8 +217,8 @@ impl PointGrid {
     pub fn block(&self, centre: Cell) -> Block<'_> {
         let mut cells: [&[Entry]; 27] = [&[]; 27];
         for (slot, cell) in cells.iter_mut().enumerate() {
-            let (dx, dy, dz) = (slot as i32 / 9 - 1, slot as i32 / 3 % 3 - 1, slot as i32 % 3 - 1);
-            *cell = self.points_of_cell(&[centre[0] + dx, centre[1] + dy, centre[2] + dz]);
+            let d = slot_offset(slot);
+            *cell = self.points_of_cell(&[centre[0] + d[0], centre[1] + d[1], centre[2] + d[2]]);
         }
         Block { centre, cells }
     }
@@ -243,37 +236,20 @@ impl PointGrid {
         let mut n = 0;
         for slot in 0..27u8 {
             if slot != 13 && !block.cells[slot as usize].is_empty() {
-                let (dx, dy, dz) = (slot as i32 / 9 - 1, slot as i32 / 3 % 3 - 1, slot as i32 % 3 - 1);
-                shell[n] = (self.box_d2(p, &[c[0] + dx, c[1] + dy, c[2] + dz]), slot);
+                let d = slot_offset(slot as usize);
+                shell[n] = (self.box_d2(p, &[c[0] + d[0], c[1] + d[1], c[2] + d[2]]), slot);
                 n += 1;
             }
         }
         let shell = &mut shell[..n];
         shell.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
         for &(box_d2, slot) in shell.iter() {
-            // d2 rounds in f32: the margin keeps "farther" true for the computed values.
-            if best.len() == k && box_d2 * (1.0 - 1e-5) > best[k - 1].0 as f64 {
+            if beyond(box_d2, &best, k) {
                 break;
             }
             offer(block.cells[slot as usize], p, me, k, &mut best);
         }
-        if (0..3).all(|a| c[a] - 1 <= self.lo[a] && self.hi[a] <= c[a] + 1) {
-            return Some(best);
-        }
-        if best.len() == k {
-            let gap = (0..3)
-                .map(|a| {
-                    let lo = (c[a] - 1) as f64 * self.cell;
-                    let hi = (c[a] + 2) as f64 * self.cell;
-                    (p[a] as f64 - lo).min(hi - p[a] as f64)
-                })
-                .fold(f64::INFINITY, f64::min)
-                - 1e-9;
-            if gap > 0.0 && (best[k - 1].0 as f64) < gap * gap * (1.0 - 1e-5) {
-                return Some(best);
-            }
-        }
-        None
+        self.settled(p, c, 1, &best, k).then_some(best)
     }
 }
 
@@ -309,6 +285,19 @@ impl<'a> Block<'a> {
             }
         }
     }
+}
+
+/// The cell offset of slot `slot` of a [`Block`] (x major, z minor; slot 13 the centre).
+fn slot_offset(slot: usize) -> [i32; 3] {
+    let s = slot as i32;
+    [s / 9 - 1, s / 3 % 3 - 1, s % 3 - 1]
+}
+
+/// Whether a cell whose box is `box_d2` from the query holds nothing that can enter the full
+/// `best` (d2 rounds in f32: the margin keeps "farther" true for the computed values).
+#[inline]
+fn beyond(box_d2: f64, best: &[(f32, u32)], k: usize) -> bool {
+    best.len() == k && box_d2 * (1.0 - 1e-5) > best[k - 1].0 as f64
 }
 
 /// Offers `list` to the sorted `best` (at most `k` by (d², index)), `me` left out.

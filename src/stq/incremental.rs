@@ -62,8 +62,6 @@ pub struct IncrementalStq {
     /// first `k` valid. The d² are kept so a merge does not re-read the neighbours'
     /// positions, scattered over B_t.
     neighbours: Vec<(f32, u32)>,
-    /// d² of the k-th neighbour.
-    kth: Vec<f32>,
     density: Vec<f32>,
 }
 
@@ -87,7 +85,6 @@ impl Clone for IncrementalStq {
             survivors: self.survivors.clone(),
             k: self.k,
             neighbours: spare(&self.neighbours),
-            kth: spare(&self.kth),
             density: spare(&self.density),
         }
     }
@@ -107,7 +104,6 @@ impl IncrementalStq {
             survivors: PointGrid::new(cell),
             k: 0,
             neighbours: Vec::new(),
-            kth: Vec::new(),
             density: Vec::new(),
         }
     }
@@ -127,7 +123,6 @@ impl IncrementalStq {
         self.in_window.resize(n, false);
         self.searched.resize(n, false);
         self.neighbours.resize(n * kk, (0.0, 0));
-        self.kth.resize(n, 0.0);
         self.density.resize(n, 0.0);
 
         let (entering, leaving) = self.move_window(&centre);
@@ -333,7 +328,6 @@ impl IncrementalStq {
             for (r, (&i, &density)) in rows.ids.iter().zip(&rows.density).enumerate() {
                 let (i, nb) = (i as usize, &rows.lists[r * k..(r + 1) * k]);
                 self.density[i] = density;
-                self.kth[i] = nb.last().map_or(0.0, |e| e.0);
                 self.neighbours[i * kk..i * kk + k].copy_from_slice(nb);
             }
         }
@@ -370,8 +364,7 @@ impl IncrementalStq {
             .par_iter()
             .with_min_len(4096)
             .filter(|&&i| {
-                kth_ball_radius(self.kth[i as usize]) >= reach
-                    && !touched.contains(&grid.cell_of(&self.xyz[i as usize]))
+                kth_ball_radius(self.kth(i)) >= reach && !touched.contains(&grid.cell_of(&self.xyz[i as usize]))
             })
             .copied()
             .collect();
@@ -388,7 +381,7 @@ impl IncrementalStq {
             return None;
         }
         let p = &self.xyz[i as usize];
-        let kth = self.kth[i as usize];
+        let kth = self.kth(i);
         let last = self.neighbours[i as usize * kk + k - 1].1;
         let (lo, hi) = newcomers.cells_of_ball(p, kth_ball_radius(kth));
         let mut fresh: Vec<(f32, u32)> = Vec::new();
@@ -455,6 +448,14 @@ impl IncrementalStq {
                 grid.insert(i, &self.xyz[i as usize]);
             }
             self.survivors = grid;
+        }
+    }
+
+    /// d² of survivor `i`'s k-th neighbour at the last step (0 with no neighbours).
+    fn kth(&self, i: u32) -> f32 {
+        match self.k {
+            0 => 0.0,
+            k => self.neighbours[i as usize * self.params.k + k - 1].0,
         }
     }
 
