@@ -216,6 +216,39 @@ fn incremental_handles_a_step_with_nothing_occupied() {
     assert_eq!(results[2], StqResult::default());
 }
 
+/// Survivors whose K-th ball is far wider than a grid cell. A dense blob 3 m away sets a
+/// millimetre cell edge; a cluster of 8 points with four sparser groups 0.4 m around it
+/// (its K nearest reach them, and its densest point is a peak); then a group 0.2 m from the
+/// cluster, many cells away, that must enter the cluster's lists. Nothing changed in the
+/// cells around the cluster: only the sampler's list of wide survivors finds them.
+#[test]
+fn incremental_tracks_survivors_whose_neighbours_lie_beyond_a_cell() {
+    let params = StqParams::default();
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    // Points within 1 cm of a voxel centre, so they pass Eq. 4.
+    let group = |at: [f32; 3], n: usize, rng: &mut ChaCha8Rng| -> Vec<[f32; 3]> {
+        (0..n).map(|_| at.map(|v| v + rng.random_range(-0.01..0.01))).collect()
+    };
+    let mut first: Vec<[f32; 3]> = Vec::new();
+    first.extend(group([0.15, 0.15, 0.65], 8, &mut rng));
+    for at in [[0.55, 0.15, 0.65], [-0.25, 0.15, 0.65], [0.15, 0.55, 0.65], [0.15, -0.25, 0.65]] {
+        first.extend(group(at, 4, &mut rng));
+    }
+    let blob: Vec<[f32; 3]> =
+        (0..2000).map(|_| [3.05 + rng.random_range(-0.01..0.01), 0.15 + rng.random_range(-0.01..0.01), 0.65]).collect();
+    first.extend(blob);
+    let second = group([0.15, 0.15, 0.45], 4, &mut rng);
+    let steps = vec![([0.15, 0.15, 0.3], first), ([0.15, 0.15, 0.3], second)];
+    let results = check_episode(&steps, &params);
+    // The cluster's peak is kept at both steps, and the new group changes its density.
+    let cluster = |r: &StqResult| -> Vec<f32> {
+        r.keep.iter().zip(&r.density).filter(|&(&i, _)| i < 8).map(|(_, &d)| d).collect()
+    };
+    let (before, after) = (cluster(&results[0]), cluster(&results[1]));
+    assert!(!before.is_empty() && !after.is_empty(), "the cluster's peak is kept: {before:?}, {after:?}");
+    assert!(after.iter().all(|d| !before.contains(d)), "its density changed: {before:?} → {after:?}");
+}
+
 #[test]
 fn incremental_matches_from_scratch_on_a_simulated_episode() {
     let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/pipelines/default.toml")).unwrap();

@@ -14,9 +14,9 @@
 //!   neighbour (then the newcomers, found in a grid of this step's new survivors, are
 //!   merged into its list); only survivors in grid cells next to a change, and the few
 //!   whose K-th ball is wider than a cell, are looked at;
-//! - peak flags (K density lookups per survivor) and the Γ quantile (one select) are
-//!   recomputed over all survivors every step: both are linear passes, cheap next to the
-//!   neighbour queries.
+//! - peak flags (K density lookups per survivor) and the Γ quantile (a parallel histogram,
+//!   then one select in a bin) are recomputed over all survivors every step: both are
+//!   linear passes, cheap next to the neighbour queries.
 //!
 //! [`search_then_query`]: super::search_then_query
 
@@ -468,7 +468,7 @@ impl IncrementalStq {
         if self.occupied_voxels == 0 {
             return StqResult::default();
         }
-        let dens: Vec<f32> = ids.iter().map(|&i| self.density[i as usize]).collect();
+        let dens: Vec<f32> = ids.par_iter().with_min_len(4096).map(|&i| self.density[i as usize]).collect();
         let threshold = quantile(&dens, self.params.density_quantile);
         let (k, kk) = (self.k, self.params.k);
         let flags: Vec<(bool, bool)> = ids

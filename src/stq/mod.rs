@@ -199,15 +199,68 @@ fn canonical_nearest(tree: &ImmutableKdTree<f32, 3>, points: &[[f32; 3]], i: usi
     }
 }
 
-/// The `q` quantile (lower value at floor(q·(n−1))) of finite-or-infinite densities.
+/// The `q` quantile (lower value at floor(q·(n−1))) of finite-or-infinite densities, in
+/// `f32::total_cmp`'s order.
 pub fn quantile(values: &[f32], q: f64) -> f32 {
     if values.is_empty() {
         return f32::INFINITY;
     }
-    let mut v = values.to_vec();
-    let idx = ((q.clamp(0.0, 1.0)) * (v.len() - 1) as f64).floor() as usize;
+    let idx = ((q.clamp(0.0, 1.0)) * (values.len() - 1) as f64).floor() as usize;
+    if values.len() < 1 << 18 {
+        return nth_value(values.to_vec(), idx);
+    }
+    // A long episode's survivors run to millions: a parallel histogram of the top 16 bits of
+    // the order key finds the bin holding rank `idx`, and only that bin is selected in (one
+    // select over a copy of everything was single-threaded and the slowest part of sampling).
+    const BINS: usize = 1 << 16;
+    let bin_of = |x: f32| (order_key(x) >> 16) as usize;
+    let hist = values
+        .par_chunks(1 << 16)
+        .fold(
+            || vec![0u32; BINS],
+            |mut h, chunk| {
+                for &x in chunk {
+                    h[bin_of(x)] += 1;
+                }
+                h
+            },
+        )
+        .reduce(
+            || vec![0u32; BINS],
+            |mut a, b| {
+                for (x, y) in a.iter_mut().zip(b) {
+                    *x += y;
+                }
+                a
+            },
+        );
+    let mut below = 0usize;
+    let mut bin = 0;
+    for (b, &count) in hist.iter().enumerate() {
+        if below + count as usize > idx {
+            bin = b;
+            break;
+        }
+        below += count as usize;
+    }
+    let inside: Vec<f32> = values.par_iter().with_min_len(1 << 14).filter(|&&x| bin_of(x) == bin).copied().collect();
+    nth_value(inside, idx - below)
+}
+
+/// The `idx`-th smallest of `v` in `total_cmp`'s order.
+fn nth_value(mut v: Vec<f32>, idx: usize) -> f32 {
     let (_, nth, _) = v.select_nth_unstable_by(idx, |a, b| a.total_cmp(b));
     *nth
+}
+
+/// A u32 whose unsigned order is `f32::total_cmp`'s order of `x`.
+fn order_key(x: f32) -> u32 {
+    let b = x.to_bits();
+    if b >> 31 == 1 {
+        !b
+    } else {
+        b | 0x8000_0000
+    }
 }
 
 /// Search-Then-Query over `points` (already restricted to the radius by the caller).
@@ -243,4 +296,36 @@ pub fn search_then_query(points: &[[f32; 3]], params: &StqParams) -> StqResult {
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    use super::*;
+
+    /// The histogram path against one select over everything, on values with many exact
+    /// ties, infinities, negative values and NaN, above and below the size that takes it.
+    #[test]
+    fn quantile_matches_one_select() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for n in [1, 2, 1000, (1 << 18) + 17, 700_000] {
+            let values: Vec<f32> = (0..n)
+                .map(|_| match rng.random_range(0..10) {
+                    0 => f32::INFINITY,
+                    1 => (rng.random_range(0..20) as f32) * 0.25,
+                    2 => -rng.random_range(0.0f32..3.0),
+                    3 if n > 2 => f32::NAN,
+                    _ => rng.random_range(0.0f32..1e4).sqrt(),
+                })
+                .collect();
+            for q in [0.0, 0.1, 0.5, 0.9, 0.999, 1.0] {
+                let idx = (q * (n - 1) as f64).floor() as usize;
+                let want = nth_value(values.clone(), idx);
+                let got = quantile(&values, q);
+                assert_eq!(got.to_bits(), want.to_bits(), "n {n}, q {q}");
+            }
+        }
+    }
 }
