@@ -223,7 +223,10 @@ fn simulator_frames(
         .map(|_| {
             let (i, j) = cells[rng.random_range(0..cells.len())];
             let (x, z) = house.nav.centre(i, j);
-            let base = unitedvln::geometry::Pose::from_heading(Vector3::new(x, 1.3, z), rng.random_range(0.0..6.28));
+            let base = unitedvln::geometry::Pose::from_heading(
+                Vector3::new(x, 1.3, z),
+                rng.random_range(0.0..std::f64::consts::TAU),
+            );
             let pitch = Rotation3::from_axis_angle(&Vector3::x_axis(), rng.random_range(-0.2..0.2));
             let pose = unitedvln::geometry::Pose::new(base.rotation * pitch, base.translation);
             let mut view = unitedvln::sim::render_view(&house.scene, &pose, &intr, cfg.camera.max_depth);
