@@ -304,6 +304,12 @@ impl IncrementalStq {
                     let near = newcomers.block(*c);
                     let block = grid.block(*c);
                     let mut rows = Rows::default();
+                    // The cell's survivors' lists lie scattered over an array of up to a
+                    // gigabyte: ask for all of them before reading the first, so their cache
+                    // misses overlap instead of queueing one by one.
+                    for e in block.own() {
+                        prefetch(&self.neighbours[e.index as usize * kk..(e.index as usize + 1) * kk]);
+                    }
                     for e in block.own() {
                         if let Some((i, nb)) = update(e.index, Some((&near, &block))) {
                             rows.push(i, &nb);
@@ -326,6 +332,9 @@ impl IncrementalStq {
         self.k = k;
         for rows in rows {
             for (r, (&i, &density)) in rows.ids.iter().zip(&rows.density).enumerate() {
+                if let Some(&ahead) = rows.ids.get(r + 8) {
+                    prefetch(&self.neighbours[ahead as usize * kk..(ahead as usize + 1) * kk]);
+                }
                 let (i, nb) = (i as usize, &rows.lists[r * k..(r + 1) * k]);
                 self.density[i] = density;
                 self.neighbours[i * kk..i * kk + k].copy_from_slice(nb);
@@ -492,6 +501,23 @@ impl IncrementalStq {
         }
         out
     }
+}
+
+/// Asks the CPU to bring `data`'s cache lines in (a hint: no effect on the results, and
+/// none at all off x86-64).
+#[inline(always)]
+fn prefetch<T>(data: &[T]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        let (start, bytes) = (data.as_ptr() as *const i8, std::mem::size_of_val(data));
+        for offset in (0..bytes).step_by(64) {
+            // SAFETY: prefetching is a hint that never faults; every address lies in `data`.
+            unsafe { _mm_prefetch(start.add(offset), _MM_HINT_T0) };
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = data;
 }
 
 /// A radius whose closed ball holds every point with `d2` at most `kth` (the f32 rounding of
