@@ -220,6 +220,10 @@ impl PointGrid {
             let d = slot_offset(slot);
             *cell = self.points_of_cell(&[centre[0] + d[0], centre[1] + d[1], centre[2] + d[2]]);
         }
+        // The 27 lists lie scattered over the heap: request them all before the first scan.
+        for cell in &cells {
+            prefetch(cell);
+        }
         Block { centre, cells }
     }
 
@@ -285,6 +289,23 @@ impl<'a> Block<'a> {
             }
         }
     }
+}
+
+/// Asks the CPU to bring `data`'s cache lines in (a hint: no effect on the results, and
+/// none at all off x86-64).
+#[inline(always)]
+pub fn prefetch<T>(data: &[T]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        let (start, bytes) = (data.as_ptr() as *const i8, std::mem::size_of_val(data));
+        for offset in (0..bytes).step_by(64) {
+            // SAFETY: prefetching is a hint that never faults; every address lies in `data`.
+            unsafe { _mm_prefetch(start.add(offset), _MM_HINT_T0) };
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = data;
 }
 
 /// The cell offset of slot `slot` of a [`Block`] (x major, z minor; slot 13 the centre).

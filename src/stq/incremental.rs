@@ -22,7 +22,7 @@
 
 use rayon::prelude::*;
 
-use super::grid::{Block, Cell, Entry, PointGrid};
+use super::grid::{prefetch, Block, Cell, Entry, PointGrid};
 use super::{density_of, eq4_neighbourhood, near_occupied, quantile, voxel_key, within_radius, StqParams, StqResult};
 use super::{CellMap, CellSet};
 
@@ -501,23 +501,6 @@ impl IncrementalStq {
         }
         out
     }
-}
-
-/// Asks the CPU to bring `data`'s cache lines in (a hint: no effect on the results, and
-/// none at all off x86-64).
-#[inline(always)]
-fn prefetch<T>(data: &[T]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-        let (start, bytes) = (data.as_ptr() as *const i8, std::mem::size_of_val(data));
-        for offset in (0..bytes).step_by(64) {
-            // SAFETY: prefetching is a hint that never faults; every address lies in `data`.
-            unsafe { _mm_prefetch(start.add(offset), _MM_HINT_T0) };
-        }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = data;
 }
 
 /// A radius whose closed ball holds every point with `d2` at most `kth` (the f32 rounding of
