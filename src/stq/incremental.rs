@@ -305,9 +305,10 @@ impl IncrementalStq {
                     let block = grid.block(*c);
                     let mut rows = Rows::default();
                     // The cell's survivors' lists lie scattered over an array of up to a
-                    // gigabyte: ask for all of them before reading the first, so their cache
-                    // misses overlap instead of queueing one by one.
-                    for e in block.own() {
+                    // gigabyte: ask for all those that will be read (an added survivor's is
+                    // re-queried, not read) before reading the first, so their cache misses
+                    // overlap instead of queueing one by one.
+                    for e in block.own().iter().filter(|e| !is_added[e.index as usize]) {
                         prefetch(&self.neighbours[e.index as usize * kk..(e.index as usize + 1) * kk]);
                     }
                     for e in block.own() {

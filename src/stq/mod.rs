@@ -214,8 +214,10 @@ pub fn quantile(values: &[f32], q: f64) -> f32 {
     // select over a copy of everything was single-threaded and the slowest part of sampling).
     const BINS: usize = 1 << 16;
     let bin_of = |x: f32| (order_key(x) >> 16) as usize;
+    // One histogram per thread's share (a finer split would allocate one per piece).
+    let share = values.len().div_ceil(rayon::current_num_threads());
     let hist = values
-        .par_chunks(1 << 16)
+        .par_chunks(share)
         .fold(
             || vec![0u32; BINS],
             |mut h, chunk| {
