@@ -8,6 +8,7 @@ pub mod encoder;
 pub mod fusion;
 pub mod gaussians;
 pub mod geometry;
+pub mod gpu;
 pub mod inspect;
 pub mod layers;
 pub mod metrics;

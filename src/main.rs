@@ -40,7 +40,7 @@ struct RunArgs {
     /// Worker threads (overrides pipeline.threads; 0 = all cores).
     #[arg(long)]
     threads: Option<usize>,
-    /// Splatting device for the render stage (overrides render.device).
+    /// Device for splatting and CLIP (overrides render.device and encoder.device): auto, cpu or gpu.
     #[arg(long, value_enum)]
     device: Option<DeviceChoice>,
 }
@@ -118,6 +118,9 @@ enum Command {
         /// fused (what the pipeline runs) or reference (candle-transformers' model, op for op).
         #[arg(long, value_enum, default_value = "fused")]
         forward: unitedvln::encoder::Forward,
+        /// Where the fused forward runs: auto (a hardware GPU when there is one, else the CPU), cpu, or gpu (any wgpu adapter, lavapipe included). Only the fused forward has a GPU path.
+        #[arg(long, value_enum, default_value = "auto")]
+        device: DeviceChoice,
         /// The embeddings Parquet to write (schema `embeddings`).
         #[arg(long)]
         out: PathBuf,
@@ -349,6 +352,7 @@ fn run(args: &RunArgs, only: Option<StageName>) -> Result<()> {
     }
     if let Some(d) = args.device {
         cfg.render.device = d;
+        cfg.encoder.device = d;
     }
     if cfg.pipeline.threads > 0 {
         rayon::ThreadPoolBuilder::new()
@@ -534,7 +538,7 @@ fn embed(
     images: &[PathBuf],
     raw_npy: Option<&Path>,
     patch_grid: Option<&str>,
-    forward: unitedvln::encoder::Forward,
+    (forward, device): (unitedvln::encoder::Forward, DeviceChoice),
     out: &Path,
 ) -> Result<()> {
     use unitedvln::encoder::{files, ClipConfig, ClipVision, PatchFeatures, Weights};
@@ -555,7 +559,13 @@ fn embed(
         Some("projected") => Some(PatchFeatures::Projected),
         Some(other) => bail!("--patch-grid: '{other}' is not hidden or projected"),
     };
-    let enc = ClipVision::load_with(&w, &cfg, forward)?;
+    let enc = match (forward, device) {
+        (unitedvln::encoder::Forward::Fused, d) => ClipVision::load_on(&w, &cfg, d)?,
+        (f, DeviceChoice::Gpu) => {
+            bail!("--device gpu runs the fused forward only; --forward {} runs on the CPU", f.name())
+        }
+        (f, _) => ClipVision::load_with(&w, &cfg, f)?,
+    };
     let (names, batch) = match (raw_npy, images.is_empty()) {
         (Some(p), true) => files::load_npy(&enc, p)?,
         (None, false) => files::load_images(&enc, &files::image_files(images)?)?,
@@ -732,9 +742,15 @@ fn main() -> ExitCode {
             SchemaAction::Validate { paths, dataset: d } => validate(paths, d.as_deref()),
         },
         Command::Splat(a) => splat(a),
-        Command::Embed { weights, config, images, raw_npy, patch_grid, forward, out } => {
-            embed(weights, config.as_deref(), images, raw_npy.as_deref(), patch_grid.as_deref(), *forward, out)
-        }
+        Command::Embed { weights, config, images, raw_npy, patch_grid, forward, device, out } => embed(
+            weights,
+            config.as_deref(),
+            images,
+            raw_npy.as_deref(),
+            patch_grid.as_deref(),
+            (*forward, *device),
+            out,
+        ),
         Command::Report { root, worst, gallery, gallery_views, allow_incomplete, training_plot } => {
             report(root, *worst, gallery.as_deref(), *gallery_views, *allow_incomplete, training_plot.as_deref())
         }

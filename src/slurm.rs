@@ -373,7 +373,8 @@ impl SlurmPlan {
         // What would make every task fail is refused now: a bad setting, missing weights, a
         // root written with another shard count. Not a missing GPU: the tasks' nodes have
         // theirs, the machine that submits them often has none.
-        cfg.render.device = crate::render::splat::DeviceChoice::Auto;
+        cfg.render.device = crate::gpu::DeviceChoice::Auto;
+        cfg.encoder.device = crate::gpu::DeviceChoice::Auto;
         let opts = crate::pipeline::RunOptions { shard: Some((0, self.shards)), ..Default::default() };
         let stages: Vec<&dyn crate::pipeline::Stage> =
             cfg.pipeline.stages.iter().map(|&n| crate::stages::stage(n)).collect();

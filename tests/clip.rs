@@ -2,9 +2,12 @@
 //! (tools/clip_golden.py): a tiny random CLIPVisionModelWithProjection with every tensor
 //! perturbed, and CLIPImageProcessor on three images of different sizes and aspect ratios.
 
+mod common;
+
 use unitedvln::encoder::clip::{check_weights, l2_normalise, FORWARD_SLICE};
 use unitedvln::encoder::preprocess::clip_preprocess;
-use unitedvln::encoder::{ClipConfig, ClipVision, Forward, PatchFeatures, Weights};
+use unitedvln::encoder::{ClipConfig, ClipOutput, ClipVision, Forward, PatchFeatures, Weights};
+use unitedvln::gpu::DeviceChoice;
 
 const DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/clip");
 
@@ -362,4 +365,205 @@ fn autograd_forward_matches_transformers_and_its_gradient_finite_differences() {
         let numeric = (at(h) - at(-h)) / (2.0 * h);
         assert!((grad[k] - numeric).abs() <= 1e-6 * (1.0 + numeric.abs()), "pixel {k}: {} vs {numeric}", grad[k]);
     }
+}
+
+/// Every output of a forward, the projected patch grid included, flattened.
+fn outputs(enc: &ClipVision, out: &ClipOutput) -> Vec<(&'static str, Vec<f32>)> {
+    let flat = |t: &candle_core::Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
+    vec![
+        ("last_hidden", flat(&out.last_hidden)),
+        ("pooled", flat(&out.pooled)),
+        ("image_embeds", flat(&out.image_embeds)),
+        ("projected patch grid", flat(&enc.patch_grid(out, PatchFeatures::Projected).unwrap())),
+    ]
+}
+
+/// GPU against CPU within 1e-4 of each output's scale (its largest magnitude, at least 1).
+fn assert_close(what: &str, gpu: &[(&str, Vec<f32>)], cpu: &[(&str, Vec<f32>)]) {
+    for ((name, a), (_, b)) in gpu.iter().zip(cpu) {
+        let scale = b.iter().fold(1f32, |m, v| m.max(v.abs()));
+        let err = max_abs(a, b);
+        eprintln!("{what}, {name}: max abs {err:e}, scale {scale}");
+        assert!(err <= 1e-4 * scale, "{what}, {name}: max abs {err} against a scale of {scale}");
+    }
+}
+
+#[test]
+fn gpu_tower_matches_transformers_and_the_fused_cpu_forward() {
+    if common::skip_gpu_tests() {
+        return;
+    }
+    // transformers' golden outputs of the tiny model.
+    let golden = Weights::File(format!("{DIR}/model.safetensors").into());
+    let gpu = ClipVision::load_on(&golden, &tiny(), DeviceChoice::Gpu).unwrap();
+    assert_eq!(gpu.describe_device()["device"], "gpu");
+    let out = gpu.forward(&gpu.batch(input_batch(2, 224), 2).unwrap()).unwrap();
+    let gold = f32s(&format!("{DIR}/outputs.bin"));
+    let mut off = 0;
+    for a in meta()["arrays"].as_array().unwrap() {
+        let n: usize = a["shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).product();
+        let got = match a["name"].as_str().unwrap() {
+            "last_hidden_state" => &out.last_hidden,
+            "pooler_output" => &out.pooled,
+            "image_embeds" => &out.image_embeds,
+            other => panic!("unexpected array {other}"),
+        };
+        let got: Vec<f32> = got.flatten_all().unwrap().to_vec1().unwrap();
+        let err = max_abs(&got, &gold[off..off + n]);
+        off += n;
+        assert!(err <= 1e-4, "GPU against transformers, {}: {err}", a["name"]);
+    }
+
+    // Weights that make attention far from uniform, on ViT-tiny at 224² and on an odd
+    // shape (26 tokens, head dim 24, rows not a multiple of the 64-row tile).
+    let dir = tempfile::tempdir().unwrap();
+    let odd = ClipConfig { hidden: 96, intermediate: 200, layers: 3, heads: 4, patch: 16, image: 80, projection: 40 };
+    for (k, (cfg, n)) in [(tiny(), 5usize), (odd, 7)].into_iter().enumerate() {
+        let path = dir.path().join(format!("w{k}.safetensors"));
+        strong_weights(&cfg, 21 + k as u64, &path);
+        let weights = Weights::File(path);
+        let cpu = ClipVision::load_on(&weights, &cfg, DeviceChoice::Cpu).unwrap();
+        assert_eq!(cpu.describe_device(), serde_json::json!({ "device": "cpu" }));
+        let mut gpu = ClipVision::load_on(&weights, &cfg, DeviceChoice::Gpu).unwrap();
+        let x = cpu.batch(input_batch(n, cfg.image), n).unwrap();
+        let want = outputs(&cpu, &cpu.forward(&x).unwrap());
+        let got = outputs(&gpu, &gpu.forward(&x).unwrap());
+        assert_close(&format!("config {k}"), &got, &want);
+        // The same bits on a second run, and when the batch is cut into submissions of 2
+        // images (the last one short).
+        assert_eq!(outputs(&gpu, &gpu.forward(&x).unwrap()), got, "config {k}: a second run");
+        gpu.limit_gpu_chunk(2);
+        assert_eq!(outputs(&gpu, &gpu.forward(&x).unwrap()), got, "config {k}: submissions of 2 images");
+    }
+}
+
+#[test]
+fn gpu_tower_matches_the_cpu_at_full_size() {
+    if common::skip_gpu_tests() {
+        return;
+    }
+    use rand::{Rng, SeedableRng};
+    // ViT-B/16 with weights scaled by fan-in (q and k twice as large, so attention logits
+    // spread over several units and softmax is far from uniform).
+    let cfg = ClipConfig::default();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let mut tensors = std::collections::HashMap::new();
+    for (name, shape) in cfg.tensor_shapes() {
+        let n: usize = shape.iter().product();
+        let fan_in = if shape.len() >= 2 { shape[1..].iter().product::<usize>() } else { 1 } as f32;
+        let (base, std) = if name.contains("norm") && name.ends_with("weight") {
+            (1.0, 0.1)
+        } else if shape.len() == 1 || name.contains("position_embedding") {
+            (0.0, 0.1)
+        } else if name.contains("q_proj") || name.contains("k_proj") {
+            (0.0, 2.0 / fan_in.sqrt())
+        } else {
+            (0.0, 1.0 / fan_in.sqrt())
+        };
+        let v: Vec<f32> = (0..n).map(|_| base + std * 3f32.sqrt() * (rng.random::<f32>() * 2.0 - 1.0)).collect();
+        tensors.insert(name, candle_core::Tensor::from_vec(v, shape, &candle_core::Device::Cpu).unwrap());
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("vit-b16.safetensors");
+    candle_core::safetensors::save(&tensors, &path).unwrap();
+    drop(tensors);
+    let weights = Weights::File(path);
+    let cpu = ClipVision::load_on(&weights, &cfg, DeviceChoice::Cpu).unwrap();
+    // One image: lavapipe takes minutes per full-size image.
+    let x = cpu.batch(input_batch(1, 224), 1).unwrap();
+    let want = outputs(&cpu, &cpu.forward(&x).unwrap());
+    drop(cpu);
+    let gpu = ClipVision::load_on(&weights, &cfg, DeviceChoice::Gpu).unwrap();
+    assert_close("ViT-B/16", &outputs(&gpu, &gpu.forward(&x).unwrap()), &want);
+}
+
+#[test]
+fn embed_and_encode_run_on_the_gpu_when_asked() {
+    if common::skip_gpu_tests() {
+        return;
+    }
+    use arrow::array::{Array, FixedSizeListArray, Float32Array};
+    let dir = tempfile::tempdir().unwrap();
+    let npy = dir.path().join("batch.npy");
+    candle_core::Tensor::from_vec(input_batch(2, 224), (2, 3, 224, 224), &candle_core::Device::Cpu)
+        .unwrap()
+        .write_npy(&npy)
+        .unwrap();
+    let cfg =
+        r#"{"hidden": 64, "intermediate": 128, "layers": 2, "heads": 4, "patch": 16, "image": 224, "projection": 32}"#;
+    let weights = format!("{DIR}/model.safetensors");
+    let embed = |extra: &[&str], out: &std::path::Path| {
+        let mut args =
+            vec!["embed", "--weights", &weights, "--config", cfg, "--raw-npy", npy.to_str().unwrap(), "--out"];
+        args.push(out.to_str().unwrap());
+        args.extend_from_slice(extra);
+        common::unitedvln(&args)
+    };
+    let out = dir.path().join("gpu.parquet");
+    let log = common::ok(&embed(&["--device", "gpu"], &out));
+    assert!(log.contains("encoding on GPU adapter"), "{log}");
+    let b: Vec<_> = unitedvln::dataset::open_part(&out, unitedvln::dataset::spec("embeddings").unwrap(), 16)
+        .unwrap()
+        .map(|b| b.unwrap())
+        .collect();
+    let emb = b[0].column_by_name("embedding").unwrap().as_any().downcast_ref::<FixedSizeListArray>().unwrap();
+    let got = emb.values().as_any().downcast_ref::<Float32Array>().unwrap().values().to_vec();
+    let gold = f32s(&format!("{DIR}/outputs.bin"));
+    for (g, w) in got.chunks(32).zip(gold[gold.len() - 64..].chunks(32)) {
+        let n = w.iter().map(|v| v * v).sum::<f32>().sqrt();
+        let w: Vec<f32> = w.iter().map(|v| v / n).collect();
+        assert!(max_abs(g, &w) < 1e-4, "embed --device gpu against transformers");
+    }
+    // Only the fused forward has a GPU path; asking for another on the GPU is refused.
+    let r = embed(&["--device", "gpu", "--forward", "reference"], &dir.path().join("no.parquet"));
+    assert!(!r.status.success());
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(err.contains("--forward reference runs on the CPU"), "{err}");
+    assert!(!dir.path().join("no.parquet").exists());
+
+    // The encode stage: `--device gpu` encodes on the adapter, the manifest says so, and
+    // the features are the CPU's within 1e-4 of their scale.
+    let toml = common::TINY.replace(
+        r#"stages = ["episodes", "simulate", "project", "encode", "stq", "gaussians", "render", "quality", "targets"]"#,
+        r#"stages = ["episodes", "simulate", "project", "encode"]"#,
+    );
+    assert_ne!(toml, common::TINY, "data_samples/tiny.toml's stages line moved");
+    let p = common::write_pipeline(dir.path(), "tiny.toml", &toml);
+    let (p, root) = (p.to_str().unwrap(), dir.path().join("out"));
+    let o = root.to_str().unwrap();
+    common::ok(&common::unitedvln(&["run", p, "--out", o, "--device", "cpu"]));
+    let part = root.join("feature_cloud/part-00000-of-00001.parquet");
+    let features = |part: &std::path::Path| -> Vec<f32> {
+        let file = std::fs::File::open(part).unwrap();
+        let reader =
+            parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).unwrap().build().unwrap();
+        let mut v = Vec::new();
+        for batch in reader {
+            let batch = batch.unwrap();
+            let f = batch.column_by_name("feature").unwrap().as_any().downcast_ref::<FixedSizeListArray>().unwrap();
+            v.extend_from_slice(f.values().as_any().downcast_ref::<Float32Array>().unwrap().values());
+        }
+        v
+    };
+    let cpu = features(&part);
+    assert!(!cpu.is_empty());
+    let log = common::ok(&common::unitedvln(&["encode", p, "--out", o, "--force", "--device", "gpu"]));
+    assert!(log.contains("encoding on GPU adapter"), "{log}");
+    let gpu = features(&part);
+    let scale = cpu.iter().fold(1f32, |m, v| m.max(v.abs()));
+    assert!(max_abs(&gpu, &cpu) <= 1e-4 * scale, "encode on the GPU: {} against {scale}", max_abs(&gpu, &cpu));
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("feature_cloud/_manifest.json")).unwrap()).unwrap();
+    let device = &manifest["parts"]["part-00000-of-00001.parquet"]["device"];
+    assert_eq!(device["device"], "gpu", "{manifest}");
+    // No Vulkan driver: auto falls back to the CPU (the CPU's own bytes), and gpu is
+    // refused before anything runs.
+    let no_driver = [("VK_ICD_FILENAMES", "/nonexistent"), ("VK_DRIVER_FILES", "/nonexistent")];
+    let log = common::ok(&common::unitedvln_env(&["encode", p, "--out", o, "--force", "--device", "auto"], &no_driver));
+    assert!(log.contains("encoding on the CPU"), "{log}");
+    assert_eq!(features(&part), cpu);
+    let r = common::unitedvln_env(&["encode", p, "--out", o, "--force", "--device", "gpu"], &no_driver);
+    assert!(!r.status.success());
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(err.contains("encoder.device = gpu") && err.contains("no GPU adapter"), "{err}");
 }

@@ -157,8 +157,21 @@ pub enum Forward {
     Autograd,
 }
 
+impl Forward {
+    /// The name `--forward` takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            Forward::Fused => "fused",
+            Forward::Reference => "reference",
+            Forward::Autograd => "autograd",
+        }
+    }
+}
+
 enum Tower {
     Fused(VisionTower),
+    /// The fused forward's arithmetic as wgpu kernels ([`super::gpu_tower`]).
+    Gpu(Box<super::gpu_tower::GpuTower>),
     Autograd(super::autograd_tower::AutogradTower),
     /// candle-transformers' model keeps its post-layernorm private; the projected patch grid
     /// needs it, so it is loaded a second time beside the model.
@@ -170,6 +183,7 @@ impl Tower {
     fn post_layernorm(&self, x: &Tensor) -> Result<Tensor> {
         Ok(match self {
             Tower::Fused(t) => t.post_layernorm(x)?,
+            Tower::Gpu(t) => t.post_layernorm(x)?,
             Tower::Autograd(t) => t.post_layernorm(x)?,
             Tower::Reference(_, ln) => ln.forward(x)?,
         })
@@ -295,6 +309,49 @@ impl ClipVision {
         Self::load_with(weights, config, Forward::Fused)
     }
 
+    /// Loads the fused forward on the device `choice` names: `cpu`, `gpu` (any wgpu
+    /// adapter, lavapipe included; an error without one) or `auto` (a hardware adapter when
+    /// there is one, else the CPU).
+    pub fn load_on(weights: &Weights, config: &ClipConfig, choice: crate::gpu::DeviceChoice) -> Result<ClipVision> {
+        use crate::gpu::{open_device, DeviceChoice};
+        let opened = match choice {
+            DeviceChoice::Cpu => None,
+            DeviceChoice::Gpu => Some(open_device("unitedvln clip", true)?),
+            DeviceChoice::Auto => match open_device("unitedvln clip", false) {
+                Ok(d) => Some(d),
+                Err(e) => {
+                    tracing::info!("encoding on the CPU: {e:#}");
+                    None
+                }
+            },
+        };
+        let mut enc = Self::load_with(weights, config, Forward::Fused)?;
+        if let Some(opened) = opened {
+            let Tower::Fused(cpu) = enc.tower else { unreachable!("load_with(Fused) gives the fused tower") };
+            let gpu = super::gpu_tower::GpuTower::new(cpu, config, opened)?;
+            let a = gpu.adapter();
+            tracing::info!("encoding on GPU adapter {} ({}, {})", a.name, a.backend, a.driver);
+            enc.tower = Tower::Gpu(Box::new(gpu));
+        }
+        Ok(enc)
+    }
+
+    /// Caps the GPU tower's submissions at `images` images (tests of the chunking; no
+    /// effect on the CPU forwards).
+    pub fn limit_gpu_chunk(&mut self, images: usize) {
+        if let Tower::Gpu(t) = &mut self.tower {
+            t.limit_chunk(images);
+        }
+    }
+
+    /// What encodes, for the manifest: {"device": "cpu"} or the adapter.
+    pub fn describe_device(&self) -> serde_json::Value {
+        match &self.tower {
+            Tower::Gpu(t) => t.adapter().manifest(),
+            _ => serde_json::json!({ "device": "cpu" }),
+        }
+    }
+
     pub fn load_with(weights: &Weights, config: &ClipConfig, forward: Forward) -> Result<ClipVision> {
         if config.hidden % config.heads != 0 || config.image % config.patch != 0 {
             bail!("encoder config: hidden must be a multiple of heads and image of patch");
@@ -339,7 +396,8 @@ impl ClipVision {
     /// [`ClipVision::forward`] with slices of `slice` images (0: the whole batch at once).
     pub fn forward_sliced(&self, pixels: &Tensor, slice: usize) -> Result<ClipOutput> {
         let n = pixels.dim(0)?;
-        if slice == 0 || n <= slice {
+        // The GPU tower cuts the batch into its own chunks.
+        if slice == 0 || n <= slice || matches!(self.tower, Tower::Gpu(_)) {
             return self.forward_whole(pixels);
         }
         let slices = n.div_ceil(slice);
@@ -387,6 +445,7 @@ impl ClipVision {
     fn forward_whole(&self, pixels: &Tensor) -> Result<ClipOutput> {
         let (last_hidden, pooled) = match &self.tower {
             Tower::Fused(t) => t.forward(pixels)?,
+            Tower::Gpu(t) => t.forward(pixels)?,
             Tower::Autograd(t) => t.forward(pixels)?,
             Tower::Reference(m, _) => {
                 let states = m.output_hidden_states(pixels)?;

@@ -4,6 +4,7 @@ pub mod autograd_tower;
 pub mod clip;
 pub mod files;
 pub mod fused_ops;
+pub mod gpu_tower;
 pub mod preprocess;
 pub mod vision_tower;
 

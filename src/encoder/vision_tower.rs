@@ -25,9 +25,9 @@ use super::clip::ClipConfig;
 use super::fused_ops::{AddProductAndBias, LayerNormRows, ProductPlusBias, QuickGelu, SelfAttention};
 
 /// A layer norm's gain and bias (eps 1e-5, as CLIP).
-struct Norm {
-    gamma: Vec<f32>,
-    beta: Vec<f32>,
+pub(super) struct Norm {
+    pub(super) gamma: Vec<f32>,
+    pub(super) beta: Vec<f32>,
 }
 
 impl Norm {
@@ -36,24 +36,25 @@ impl Norm {
     }
 
     /// x: (…, D) contiguous.
-    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+    pub(super) fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         x.apply_op1_no_bwd(&LayerNormRows { gamma: &self.gamma, beta: &self.beta, eps: 1e-5 })
     }
 }
 
-struct EncoderLayer {
-    layer_norm1: Norm,
+/// The GPU tower ([`super::gpu_tower`]) uploads these same arrays.
+pub(super) struct EncoderLayer {
+    pub(super) layer_norm1: Norm,
     // Weights are stored transposed, (in, out) row-major: see `fused_ops::accumulate_product`.
     /// (D, 3·D): q_proj, k_proj and v_proj side by side, so one matrix product makes all three.
-    qkv_weight: Tensor,
-    qkv_bias: Vec<f32>,
-    out_weight: Tensor,
-    out_bias: Vec<f32>,
-    layer_norm2: Norm,
-    fc1_weight: Tensor,
-    fc1_bias: Vec<f32>,
-    fc2_weight: Tensor,
-    fc2_bias: Vec<f32>,
+    pub(super) qkv_weight: Tensor,
+    pub(super) qkv_bias: Vec<f32>,
+    pub(super) out_weight: Tensor,
+    pub(super) out_bias: Vec<f32>,
+    pub(super) layer_norm2: Norm,
+    pub(super) fc1_weight: Tensor,
+    pub(super) fc1_bias: Vec<f32>,
+    pub(super) fc2_weight: Tensor,
+    pub(super) fc2_bias: Vec<f32>,
 }
 
 impl EncoderLayer {
@@ -98,13 +99,13 @@ impl EncoderLayer {
 /// The vision tower (no projection): embeddings, pre-layernorm, the encoder layers, and the
 /// post-layernorm of the class token. Reads the `vision_model.*` tensors under `vb`.
 pub struct VisionTower {
-    patch_embedding: candle_nn::Conv2d,
-    class_embedding: Tensor,
-    position_embedding: Tensor,
-    pre_layrnorm: Norm,
-    layers: Vec<EncoderLayer>,
-    post_layernorm: Norm,
-    heads: usize,
+    pub(super) patch_embedding: candle_nn::Conv2d,
+    pub(super) class_embedding: Tensor,
+    pub(super) position_embedding: Tensor,
+    pub(super) pre_layrnorm: Norm,
+    pub(super) layers: Vec<EncoderLayer>,
+    pub(super) post_layernorm: Norm,
+    pub(super) heads: usize,
 }
 
 impl VisionTower {

@@ -134,24 +134,25 @@ fn machine_dependence(name: &str, manifests: &BTreeMap<String, Manifest>, seen: 
     }
     seen.push(name.to_string());
     let stage: Option<StageName> = serde_json::from_value(serde_json::Value::String(m.stage.clone())).ok();
+    let gpus: Vec<String> = m
+        .parts
+        .values()
+        .filter_map(|e| e.device.as_ref())
+        .flat_map(|d| [Some(d), d.get("encoder")].into_iter().flatten())
+        .filter(|d| d.get("device").and_then(|v| v.as_str()) == Some("gpu"))
+        .map(|d| d.get("adapter").and_then(|v| v.as_str()).unwrap_or("a GPU").to_string())
+        .collect();
+    if let Some(adapter) = gpus.first() {
+        return Some(format!(
+            "computed on the GPU ({adapter}): another GPU, driver or the CPU path can change the last bits"
+        ));
+    }
     if stage.is_some_and(|s| CLIP_STAGES.contains(&s)) {
         return Some(
             "CLIP features: gemm picks its kernels and cache blocking from the CPU, so the last bits can \
              differ on another kind of CPU (same kind of CPU: same bytes)"
                 .to_string(),
         );
-    }
-    let gpus: Vec<String> = m
-        .parts
-        .values()
-        .filter_map(|e| e.device.as_ref())
-        .filter(|d| d.get("device").and_then(|v| v.as_str()) == Some("gpu"))
-        .map(|d| d.get("adapter").and_then(|v| v.as_str()).unwrap_or("a GPU").to_string())
-        .collect();
-    if let Some(adapter) = gpus.first() {
-        return Some(format!(
-            "rendered on the GPU ({adapter}): another GPU, driver or the CPU path can change the last bits"
-        ));
     }
     for input in &m.inputs {
         if let Some(why) = machine_dependence(input, manifests, seen) {

@@ -15,6 +15,7 @@ use crate::encoder::preprocess::{clip_preprocess, short_side_size};
 use crate::encoder::{ClipConfig, ClipVision, PatchFeatures, Weights};
 use crate::geometry::heading_of;
 use crate::geometry::valid_depth;
+use crate::gpu::DeviceChoice;
 use crate::pipeline::{PipelineConfig, ShardContext, ShardOutput, Stage, StageName};
 use crate::progress::Progress;
 
@@ -32,6 +33,11 @@ pub struct EncoderSettings {
     pub batch_views: usize,
     /// clip_targets also stores each target's patch grid.
     pub target_patch_grid: bool,
+    /// Where CLIP runs: `auto` (a hardware GPU when there is one, else the CPU), `cpu`, or
+    /// `gpu` (any wgpu adapter, lavapipe included). Not part of the cache key: the GPU's
+    /// numbers agree with the CPU's to 1e-4 of the output scale, and every part's manifest
+    /// records the device that computed it.
+    pub device: DeviceChoice,
 }
 
 impl Default for EncoderSettings {
@@ -42,6 +48,7 @@ impl Default for EncoderSettings {
             patch_features: PatchFeatures::Hidden,
             batch_views: 24,
             target_patch_grid: false,
+            device: DeviceChoice::Auto,
         }
     }
 }
@@ -61,7 +68,11 @@ impl EncoderSettings {
             .resolved_weights()
             .and_then(|w| w.describe())
             .unwrap_or_else(|e| serde_json::json!({ "error": e.to_string() }));
-        serde_json::json!({ "encoder": self, "weights": weights })
+        let mut encoder = serde_json::json!(self);
+        if let Some(e) = encoder.as_object_mut() {
+            e.remove("device");
+        }
+        serde_json::json!({ "encoder": encoder, "weights": weights })
     }
 
     /// The weights a run will load exist and hold every tensor of the configured model.
@@ -81,6 +92,11 @@ impl EncoderSettings {
             }
             crate::encoder::clip::check_weights(&p, &self.model).context(from)?;
         }
+        // `gpu` must find an adapter now, not after the stages before this one; `auto`
+        // falls back to the CPU by design.
+        if self.device == DeviceChoice::Gpu {
+            crate::gpu::open_device("unitedvln clip", true).context("encoder.device = gpu")?;
+        }
         Ok(())
     }
 
@@ -94,7 +110,7 @@ impl EncoderSettings {
                 tracing::warn!("random encoder weights (seed {seed}, first loaded by {stage}): CLIP features and targets are meaningless; set encoder.weights or UNITEDVLN_CLIP_WEIGHTS to a model.safetensors");
             }
         }
-        ClipVision::load(&weights, &self.model)
+        ClipVision::load_on(&weights, &self.model, self.device)
     }
 
     pub fn feature_size(&self) -> usize {
@@ -232,7 +248,7 @@ impl Stage for EncodeStage {
             ("patches_without_depth".to_string(), skipped),
         ]
         .into();
-        Ok(ShardOutput { info, stats, device: None })
+        Ok(ShardOutput { info, stats, device: Some(enc.describe_device()) })
     }
 }
 

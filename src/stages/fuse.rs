@@ -318,7 +318,10 @@ impl Stage for FuseStage {
         progress.finish();
         let info = writer.finish()?;
         let stats = [("candidates".to_string(), rows_done), ("future_views".to_string(), views_done)].into();
-        Ok(ShardOutput { info, stats, device: Some(splatter.describe()) })
+        // The splatter's device, and where CLIP ran under "encoder".
+        let mut device = splatter.describe();
+        device["encoder"] = enc.describe_device();
+        Ok(ShardOutput { info, stats, device: Some(device) })
     }
 }
 

@@ -105,6 +105,6 @@ impl Stage for TargetsStage {
         }
         progress.finish();
         let info = writer.finish()?;
-        Ok(ShardOutput { info, stats: [("views".to_string(), row as u64)].into(), device: None })
+        Ok(ShardOutput { info, stats: [("views".to_string(), row as u64)].into(), device: Some(enc.describe_device()) })
     }
 }

@@ -1,24 +1,11 @@
 //! Which renderer splats: the CPU path of [`super`] or the wgpu path of [`super::gpu`].
 
 use anyhow::Result;
-use serde::{Deserialize, Serialize};
 
 use super::gpu::{GpuOptions, GpuSplatter};
 use super::{render_views, Gaussians, SplatCamera, SplatImage, SplatSettings};
 
-/// `--device` / `render.device`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "snake_case")]
-pub enum DeviceChoice {
-    /// A hardware GPU adapter when there is one, the CPU renderer otherwise (software
-    /// Vulkan such as lavapipe is slower than the CPU renderer and is not chosen).
-    #[default]
-    Auto,
-    /// The CPU renderer (rayon); never opens a GPU.
-    Cpu,
-    /// Any wgpu adapter, software ones included; an error when there is none.
-    Gpu,
-}
+pub use crate::gpu::DeviceChoice;
 
 pub enum Splatter {
     Cpu,
@@ -50,17 +37,7 @@ impl Splatter {
     pub fn describe(&self) -> serde_json::Value {
         match self {
             Splatter::Cpu => serde_json::json!({ "device": "cpu" }),
-            Splatter::Gpu(g) => {
-                let a = g.adapter();
-                serde_json::json!({
-                    "device": "gpu",
-                    "adapter": a.name,
-                    "backend": a.backend,
-                    "device_type": a.device_type,
-                    "driver": a.driver,
-                    "driver_info": a.driver_info,
-                })
-            }
+            Splatter::Gpu(g) => g.adapter().manifest(),
         }
     }
 

@@ -8,14 +8,14 @@
 //! binding. Buffers are kept and grown across chunks; a chunk's image readback is mapped
 //! while the next chunk is uploaded and projected.
 
-use std::borrow::Cow;
 use std::collections::HashMap;
 use std::sync::{mpsc, Mutex};
 
 use anyhow::{anyhow, bail, Context, Result};
 use bytemuck::{Pod, Zeroable};
-use serde::Serialize;
 use wgpu::util::DeviceExt;
+
+pub use crate::gpu::AdapterDescription;
 
 use super::{Gaussians, SplatCamera, SplatImage, SplatSettings};
 
@@ -33,35 +33,6 @@ const SCAN: &str = include_str!("../../../shaders/scan.wgsl");
 const SORT: &str = include_str!("../../../shaders/sort.wgsl");
 const TILE_RANGES: &str = include_str!("../../../shaders/tile_ranges.wgsl");
 const RASTERIZE: &str = include_str!("../../../shaders/rasterize.wgsl");
-
-/// What the adapter is, for logs and manifests.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct AdapterDescription {
-    pub name: String,
-    pub backend: String,
-    pub device_type: String,
-    pub driver: String,
-    pub driver_info: String,
-}
-
-impl AdapterDescription {
-    fn of(info: &wgpu::AdapterInfo) -> Self {
-        AdapterDescription {
-            name: info.name.clone(),
-            backend: info.backend.to_string(),
-            device_type: match info.device_type {
-                wgpu::DeviceType::DiscreteGpu => "discrete GPU",
-                wgpu::DeviceType::IntegratedGpu => "integrated GPU",
-                wgpu::DeviceType::VirtualGpu => "virtual GPU",
-                wgpu::DeviceType::Cpu => "CPU (software)",
-                wgpu::DeviceType::Other => "other",
-            }
-            .to_string(),
-            driver: info.driver.clone(),
-            driver_info: info.driver_info.clone(),
-        }
-    }
-}
 
 #[derive(Debug, Clone, Default)]
 pub struct GpuOptions {
@@ -176,58 +147,8 @@ impl GpuSplatter {
     /// `allow_software = false`, a CPU adapter (lavapipe, SwiftShader) is refused unless
     /// `WGPU_ADAPTER_NAME` asked for it.
     pub fn open(options: &GpuOptions, allow_software: bool) -> Result<GpuSplatter> {
-        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
-        let all = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
-        if all.is_empty() {
-            bail!(
-                "no GPU adapter: wgpu found no Vulkan device ({}); install a Vulkan loader and driver \
-                 (apt-get install libvulkan1 mesa-vulkan-drivers gives lavapipe on any CPU) or use --device cpu",
-                ["WGPU_BACKEND", "VK_ICD_FILENAMES"]
-                    .map(|k| format!("{k} {}", std::env::var(k).map_or("not set".to_string(), |v| format!("= {v}"))))
-                    .join(", ")
-            );
-        }
-        let adapter = match std::env::var("WGPU_ADAPTER_NAME") {
-            Ok(wanted) => {
-                let w = wanted.to_lowercase();
-                let names: Vec<String> = all.iter().map(|a| a.get_info().name).collect();
-                all.into_iter().find(|a| a.get_info().name.to_lowercase().contains(&w)).ok_or_else(|| {
-                    anyhow!("WGPU_ADAPTER_NAME = '{wanted}' matches none of the adapters: {}", names.join(", "))
-                })?
-            }
-            Err(_) => {
-                // Hardware first (discrete, integrated, virtual), then whatever is left.
-                let rank = |a: &wgpu::Adapter| match a.get_info().device_type {
-                    wgpu::DeviceType::DiscreteGpu => 0,
-                    wgpu::DeviceType::IntegratedGpu => 1,
-                    wgpu::DeviceType::VirtualGpu => 2,
-                    wgpu::DeviceType::Other => 3,
-                    wgpu::DeviceType::Cpu => 4,
-                };
-                let mut all = all;
-                all.sort_by_key(rank);
-                let first = all.into_iter().next().expect("not empty");
-                if !allow_software && first.get_info().device_type == wgpu::DeviceType::Cpu {
-                    bail!(
-                        "only a software Vulkan adapter ({}) is present; it is slower than the CPU renderer \
-                         (ask for it with --device gpu or WGPU_ADAPTER_NAME)",
-                        first.get_info().name
-                    );
-                }
-                first
-            }
-        };
-        let info = adapter.get_info();
-        let limits = adapter.limits();
-        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
-            label: Some("unitedvln splat"),
-            required_features: wgpu::Features::empty(),
-            required_limits: limits.clone(),
-            experimental_features: wgpu::ExperimentalFeatures::disabled(),
-            memory_hints: wgpu::MemoryHints::Performance,
-            trace: wgpu::Trace::Off,
-        }))
-        .with_context(|| format!("opening GPU adapter {}", info.name))?;
+        let crate::gpu::OpenedDevice { device, queue, adapter, limits } =
+            crate::gpu::open_device("unitedvln splat", allow_software)?;
         let mut max_binding = limits.max_storage_buffer_binding_size.min(limits.max_buffer_size);
         if let Some(cap) = options.max_binding_bytes {
             max_binding = max_binding.min(cap);
@@ -235,10 +156,6 @@ impl GpuSplatter {
         // Buffer sizes are rounded up to 256 bytes (see Pool::get).
         max_binding &= !255;
         let budget = options.chunk_budget_bytes.unwrap_or(DEFAULT_CHUNK_BUDGET);
-        // Errors that are not caught by an error scope are bugs: keep them loud.
-        device.on_uncaptured_error(std::sync::Arc::new(|e: wgpu::Error| {
-            tracing::error!("wgpu: {e}");
-        }));
         let kernels = Kernels {
             project: build(&device, PROJECT, "project")?,
             bin_tiles: build(&device, BIN_TILES, "bin_tiles")?,
@@ -252,7 +169,7 @@ impl GpuSplatter {
         Ok(GpuSplatter {
             device,
             queue,
-            adapter: AdapterDescription::of(&info),
+            adapter,
             max_binding,
             budget,
             max_groups: limits.max_compute_workgroups_per_dimension,
@@ -770,26 +687,9 @@ impl GpuSplatter {
     }
 }
 
-/// One WGSL entry point, with the shared definitions prepended; shader errors are
-/// returned, not panicked on.
+/// One WGSL entry point, with the shared definitions prepended.
 fn build(device: &wgpu::Device, src: &str, entry: &str) -> Result<wgpu::ComputePipeline> {
-    let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
-    let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
-        label: Some(entry),
-        source: wgpu::ShaderSource::Wgsl(Cow::Owned(format!("{COMMON}\n{src}"))),
-    });
-    let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-        label: Some(entry),
-        layout: None,
-        module: &module,
-        entry_point: Some(entry),
-        compilation_options: Default::default(),
-        cache: None,
-    });
-    if let Some(e) = pollster::block_on(scope.pop()) {
-        bail!("building WGSL kernel {entry}: {e}");
-    }
-    Ok(pipeline)
+    crate::gpu::build_kernel(device, &format!("{COMMON}\n{src}"), entry)
 }
 
 fn upload(dev: &wgpu::Device, queue: &wgpu::Queue, pool: &mut Pool, name: &'static str, bytes: &[u8]) -> wgpu::Buffer {

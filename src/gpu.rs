@@ -1,0 +1,156 @@
+//! The wgpu device every GPU path opens (the splatter, the CLIP tower): which adapter is
+//! chosen, what `--device` means, and how a WGSL kernel is built. One place, so that both
+//! paths pick the same adapter for the same environment and say the same things.
+
+use std::borrow::Cow;
+
+use anyhow::{anyhow, bail, Context, Result};
+use serde::{Deserialize, Serialize};
+
+/// `--device` / `render.device` / `encoder.device`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum DeviceChoice {
+    /// A hardware GPU adapter when there is one, the CPU otherwise (software Vulkan such as
+    /// lavapipe is slower than the CPU path and is not chosen).
+    #[default]
+    Auto,
+    /// The CPU path (rayon); never opens a GPU.
+    Cpu,
+    /// Any wgpu adapter, software ones included; an error when there is none.
+    Gpu,
+}
+
+/// What the adapter is, for logs and manifests.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct AdapterDescription {
+    pub name: String,
+    pub backend: String,
+    pub device_type: String,
+    pub driver: String,
+    pub driver_info: String,
+}
+
+impl AdapterDescription {
+    fn of(info: &wgpu::AdapterInfo) -> Self {
+        AdapterDescription {
+            name: info.name.clone(),
+            backend: info.backend.to_string(),
+            device_type: match info.device_type {
+                wgpu::DeviceType::DiscreteGpu => "discrete GPU",
+                wgpu::DeviceType::IntegratedGpu => "integrated GPU",
+                wgpu::DeviceType::VirtualGpu => "virtual GPU",
+                wgpu::DeviceType::Cpu => "CPU (software)",
+                wgpu::DeviceType::Other => "other",
+            }
+            .to_string(),
+            driver: info.driver.clone(),
+            driver_info: info.driver_info.clone(),
+        }
+    }
+
+    /// The manifest's record of a part computed on this adapter.
+    pub fn manifest(&self) -> serde_json::Value {
+        serde_json::json!({
+            "device": "gpu",
+            "adapter": self.name,
+            "backend": self.backend,
+            "device_type": self.device_type,
+            "driver": self.driver,
+            "driver_info": self.driver_info,
+        })
+    }
+}
+
+/// An opened wgpu device with the adapter's limits.
+pub struct OpenedDevice {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub adapter: AdapterDescription,
+    pub limits: wgpu::Limits,
+}
+
+/// Opens the adapter that `WGPU_ADAPTER_NAME` names (a substring of its name), or else the
+/// first of discrete, integrated, virtual, other, CPU adapters; backends follow
+/// `WGPU_BACKEND`. With `allow_software = false`, a CPU adapter (lavapipe, SwiftShader) is
+/// refused unless `WGPU_ADAPTER_NAME` asked for it.
+pub fn open_device(label: &str, allow_software: bool) -> Result<OpenedDevice> {
+    let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+    let all = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
+    if all.is_empty() {
+        bail!(
+            "no GPU adapter: wgpu found no Vulkan device ({}); install a Vulkan loader and driver \
+             (apt-get install libvulkan1 mesa-vulkan-drivers gives lavapipe on any CPU) or use --device cpu",
+            ["WGPU_BACKEND", "VK_ICD_FILENAMES"]
+                .map(|k| format!("{k} {}", std::env::var(k).map_or("not set".to_string(), |v| format!("= {v}"))))
+                .join(", ")
+        );
+    }
+    let adapter = match std::env::var("WGPU_ADAPTER_NAME") {
+        Ok(wanted) => {
+            let w = wanted.to_lowercase();
+            let names: Vec<String> = all.iter().map(|a| a.get_info().name).collect();
+            all.into_iter().find(|a| a.get_info().name.to_lowercase().contains(&w)).ok_or_else(|| {
+                anyhow!("WGPU_ADAPTER_NAME = '{wanted}' matches none of the adapters: {}", names.join(", "))
+            })?
+        }
+        Err(_) => {
+            // Hardware first (discrete, integrated, virtual), then whatever is left.
+            let rank = |a: &wgpu::Adapter| match a.get_info().device_type {
+                wgpu::DeviceType::DiscreteGpu => 0,
+                wgpu::DeviceType::IntegratedGpu => 1,
+                wgpu::DeviceType::VirtualGpu => 2,
+                wgpu::DeviceType::Other => 3,
+                wgpu::DeviceType::Cpu => 4,
+            };
+            let mut all = all;
+            all.sort_by_key(rank);
+            let first = all.into_iter().next().expect("not empty");
+            if !allow_software && first.get_info().device_type == wgpu::DeviceType::Cpu {
+                bail!(
+                    "only a software Vulkan adapter ({}) is present; it is slower than the CPU path \
+                     (ask for it with --device gpu or WGPU_ADAPTER_NAME)",
+                    first.get_info().name
+                );
+            }
+            first
+        }
+    };
+    let info = adapter.get_info();
+    let limits = adapter.limits();
+    let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+        label: Some(label),
+        required_features: wgpu::Features::empty(),
+        required_limits: limits.clone(),
+        experimental_features: wgpu::ExperimentalFeatures::disabled(),
+        memory_hints: wgpu::MemoryHints::Performance,
+        trace: wgpu::Trace::Off,
+    }))
+    .with_context(|| format!("opening GPU adapter {}", info.name))?;
+    // Errors that are not caught by an error scope are bugs: keep them loud.
+    device.on_uncaptured_error(std::sync::Arc::new(|e: wgpu::Error| {
+        tracing::error!("wgpu: {e}");
+    }));
+    Ok(OpenedDevice { device, queue, adapter: AdapterDescription::of(&info), limits })
+}
+
+/// One WGSL entry point of `source`; shader errors are returned, not panicked on.
+pub fn build_kernel(device: &wgpu::Device, source: &str, entry: &str) -> Result<wgpu::ComputePipeline> {
+    let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
+    let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+        label: Some(entry),
+        source: wgpu::ShaderSource::Wgsl(Cow::Owned(source.to_string())),
+    });
+    let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+        label: Some(entry),
+        layout: None,
+        module: &module,
+        entry_point: Some(entry),
+        compilation_options: Default::default(),
+        cache: None,
+    });
+    if let Some(e) = pollster::block_on(scope.pop()) {
+        bail!("building WGSL kernel {entry}: {e}");
+    }
+    Ok(pipeline)
+}
