@@ -154,3 +154,84 @@ pub fn build_kernel(device: &wgpu::Device, source: &str, entry: &str) -> Result<
     }
     Ok(pipeline)
 }
+
+/// One compute pass: `params` as the uniform at binding 0, `buffers` at their numbers, over
+/// `groups` workgroups. `what` names the caller in errors ("GPU splat", "GPU CLIP").
+pub fn dispatch(
+    device: &wgpu::Device,
+    enc: &mut wgpu::CommandEncoder,
+    pipeline: &wgpu::ComputePipeline,
+    (params, buffers): (&[u8], &[(u32, &wgpu::Buffer)]),
+    groups: [u32; 3],
+    (what, max_groups): (&str, u32),
+) -> Result<()> {
+    use wgpu::util::DeviceExt;
+    if groups.contains(&0) {
+        return Ok(());
+    }
+    if groups.iter().any(|&g| g > max_groups) {
+        bail!(
+            "{what}: a dispatch of {} × {} × {} workgroups exceeds the adapter's {max_groups} per dimension",
+            groups[0],
+            groups[1],
+            groups[2]
+        );
+    }
+    let params = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+        label: Some("params"),
+        contents: params,
+        usage: wgpu::BufferUsages::UNIFORM,
+    });
+    let mut entries = vec![wgpu::BindGroupEntry { binding: 0, resource: params.as_entire_binding() }];
+    for (k, b) in buffers {
+        entries.push(wgpu::BindGroupEntry { binding: *k, resource: b.as_entire_binding() });
+    }
+    let bind = device.create_bind_group(&wgpu::BindGroupDescriptor {
+        label: None,
+        layout: &pipeline.get_bind_group_layout(0),
+        entries: &entries,
+    });
+    let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: None, timestamp_writes: None });
+    pass.set_pipeline(pipeline);
+    pass.set_bind_group(0, &bind, &[]);
+    pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
+    Ok(())
+}
+
+/// Copies each (buffer, offset, bytes) piece into one readback buffer, submits `enc`,
+/// waits for the queue and returns the pieces' values back to back. (Any other pending
+/// readback is mapped by the same wait.)
+pub fn submit_and_read<T: bytemuck::Pod>(
+    device: &wgpu::Device,
+    queue: &wgpu::Queue,
+    mut enc: wgpu::CommandEncoder,
+    pieces: &[(&wgpu::Buffer, u64, u64)],
+) -> Result<Vec<T>> {
+    let total: u64 = pieces.iter().map(|p| p.2).sum();
+    let out = device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some("readback"),
+        size: total.max(4),
+        usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+        mapped_at_creation: false,
+    });
+    let mut at = 0;
+    for &(buffer, offset, bytes) in pieces {
+        if bytes > 0 {
+            enc.copy_buffer_to_buffer(buffer, offset, &out, at, bytes);
+        }
+        at += bytes;
+    }
+    queue.submit([enc.finish()]);
+    let (tx, rx) = std::sync::mpsc::channel();
+    out.slice(..).map_async(wgpu::MapMode::Read, move |r| {
+        let _ = tx.send(r);
+    });
+    device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| anyhow!("GPU wait: {e}"))?;
+    rx.recv().context("GPU readback lost")?.map_err(|e| anyhow!("GPU readback: {e}"))?;
+    let data = {
+        let view = out.get_mapped_range(..).map_err(|e| anyhow!("GPU readback: {e}"))?;
+        bytemuck::cast_slice::<u8, T>(&view)[..total as usize / std::mem::size_of::<T>()].to_vec()
+    };
+    out.unmap();
+    Ok(data)
+}

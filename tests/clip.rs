@@ -46,18 +46,42 @@ fn max_abs(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
 }
 
-#[test]
-fn tiny_model_matches_transformers() {
-    let m = meta();
-    let enc = ClipVision::load(&Weights::File(format!("{DIR}/model.safetensors").into()), &tiny()).unwrap();
-    let x = enc.batch(input_batch(2, 224), 2).unwrap();
-    let out = enc.forward(&x).unwrap();
+/// The test batch of two images as a normalised NCHW .npy in `dir`.
+fn write_input_npy(dir: &std::path::Path) -> std::path::PathBuf {
+    let npy = dir.join("batch.npy");
+    candle_core::Tensor::from_vec(input_batch(2, 224), (2, 3, 224, 224), &candle_core::Device::Cpu)
+        .unwrap()
+        .write_npy(&npy)
+        .unwrap();
+    npy
+}
+
+/// The embeddings `embed` wrote are transformers' normalised image_embeds of the tiny
+/// model (within 1e-4); returns the file's batches.
+fn assert_embeddings_match_transformers(out: &std::path::Path, what: &str) -> Vec<arrow::record_batch::RecordBatch> {
+    use arrow::array::{Array, FixedSizeListArray, Float32Array};
+    let b: Vec<_> = unitedvln::dataset::open_part(out, unitedvln::dataset::spec("embeddings").unwrap(), 16)
+        .unwrap()
+        .map(|b| b.unwrap())
+        .collect();
+    let emb = b[0].column_by_name("embedding").unwrap().as_any().downcast_ref::<FixedSizeListArray>().unwrap();
+    let got = emb.values().as_any().downcast_ref::<Float32Array>().unwrap().values().to_vec();
+    let gold = f32s(&format!("{DIR}/outputs.bin"));
+    for (g, w) in got.chunks(32).zip(gold[gold.len() - 64..].chunks(32)) {
+        let n = w.iter().map(|v| v * v).sum::<f32>().sqrt();
+        let w: Vec<f32> = w.iter().map(|v| v / n).collect();
+        assert!(max_abs(g, &w) < 1e-4, "{what}: embeddings against transformers");
+    }
+    b
+}
+
+/// A forward of the tiny model over `input_batch(2, 224)` matches transformers' outputs
+/// within 1e-4.
+fn assert_matches_golden(out: &ClipOutput, what: &str) {
     let gold = f32s(&format!("{DIR}/outputs.bin"));
     let mut off = 0;
-    for a in m["arrays"].as_array().unwrap() {
+    for a in meta()["arrays"].as_array().unwrap() {
         let n: usize = a["shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).product();
-        let want = &gold[off..off + n];
-        off += n;
         let got = match a["name"].as_str().unwrap() {
             "last_hidden_state" => &out.last_hidden,
             "pooler_output" => &out.pooled,
@@ -65,10 +89,20 @@ fn tiny_model_matches_transformers() {
             other => panic!("unexpected array {other}"),
         };
         let got: Vec<f32> = got.flatten_all().unwrap().to_vec1().unwrap();
-        let err = max_abs(&got, want);
-        eprintln!("{}: max abs error {err:e}", a["name"]);
-        assert!(err <= 1e-4, "{}: {err}", a["name"]);
+        let err = max_abs(&got, &gold[off..off + n]);
+        off += n;
+        eprintln!("{what}, {}: max abs error {err:e}", a["name"]);
+        assert!(err <= 1e-4, "{what} against transformers, {}: {err}", a["name"]);
     }
+}
+
+#[test]
+fn tiny_model_matches_transformers() {
+    let enc = ClipVision::load(&Weights::File(format!("{DIR}/model.safetensors").into()), &tiny()).unwrap();
+    let x = enc.batch(input_batch(2, 224), 2).unwrap();
+    let out = enc.forward(&x).unwrap();
+    assert_matches_golden(&out, "CPU");
+    let gold = f32s(&format!("{DIR}/outputs.bin"));
     // Normalised embeddings have unit length; the patch grid is the tokens after the class token.
     let e: Vec<f32> = l2_normalise(&out.image_embeds).unwrap().flatten_all().unwrap().to_vec1().unwrap();
     for row in e.chunks(32) {
@@ -167,13 +201,9 @@ fn random_weights_are_seeded() {
 
 #[test]
 fn embed_cli_matches_transformers_on_a_raw_batch() {
-    use arrow::array::{Array, FixedSizeListArray, Float32Array};
+    use arrow::array::Array;
     let dir = tempfile::tempdir().unwrap();
-    let npy = dir.path().join("batch.npy");
-    candle_core::Tensor::from_vec(input_batch(2, 224), (2, 3, 224, 224), &candle_core::Device::Cpu)
-        .unwrap()
-        .write_npy(&npy)
-        .unwrap();
+    let npy = write_input_npy(dir.path());
     let cfg =
         r#"{"hidden": 64, "intermediate": 128, "layers": 2, "heads": 4, "patch": 16, "image": 224, "projection": 32}"#;
     for forward in ["fused", "reference"] {
@@ -195,20 +225,7 @@ fn embed_cli_matches_transformers_on_a_raw_batch() {
             .output()
             .unwrap();
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        let b: Vec<_> = unitedvln::dataset::open_part(&out, unitedvln::dataset::spec("embeddings").unwrap(), 16)
-            .unwrap()
-            .map(|b| b.unwrap())
-            .collect();
-        let emb = b[0].column_by_name("embedding").unwrap().as_any().downcast_ref::<FixedSizeListArray>().unwrap();
-        let got = emb.values().as_any().downcast_ref::<Float32Array>().unwrap().values().to_vec();
-        // transformers' image_embeds, normalised.
-        let gold = f32s(&format!("{DIR}/outputs.bin"));
-        let want = &gold[gold.len() - 64..];
-        for (g, w) in got.chunks(32).zip(want.chunks(32)) {
-            let n = w.iter().map(|v| v * v).sum::<f32>().sqrt();
-            let w: Vec<f32> = w.iter().map(|v| v / n).collect();
-            assert!(max_abs(g, &w) < 1e-4, "{forward}");
-        }
+        let b = assert_embeddings_match_transformers(&out, forward);
         assert_eq!(b[0].column_by_name("patch_grid").unwrap().null_count(), 2);
     }
 }
@@ -398,21 +415,7 @@ fn gpu_tower_matches_transformers_and_the_fused_cpu_forward() {
     let gpu = ClipVision::load_on(&golden, &tiny(), DeviceChoice::Gpu).unwrap();
     assert_eq!(gpu.describe_device()["device"], "gpu");
     let out = gpu.forward(&gpu.batch(input_batch(2, 224), 2).unwrap()).unwrap();
-    let gold = f32s(&format!("{DIR}/outputs.bin"));
-    let mut off = 0;
-    for a in meta()["arrays"].as_array().unwrap() {
-        let n: usize = a["shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).product();
-        let got = match a["name"].as_str().unwrap() {
-            "last_hidden_state" => &out.last_hidden,
-            "pooler_output" => &out.pooled,
-            "image_embeds" => &out.image_embeds,
-            other => panic!("unexpected array {other}"),
-        };
-        let got: Vec<f32> = got.flatten_all().unwrap().to_vec1().unwrap();
-        let err = max_abs(&got, &gold[off..off + n]);
-        off += n;
-        assert!(err <= 1e-4, "GPU against transformers, {}: {err}", a["name"]);
-    }
+    assert_matches_golden(&out, "GPU");
 
     // Weights that make attention far from uniform, on ViT-tiny at 224² and on an odd
     // shape (26 tokens, head dim 24, rows not a multiple of the 64-row tile).
@@ -484,11 +487,7 @@ fn embed_and_encode_run_on_the_gpu_when_asked() {
     }
     use arrow::array::{Array, FixedSizeListArray, Float32Array};
     let dir = tempfile::tempdir().unwrap();
-    let npy = dir.path().join("batch.npy");
-    candle_core::Tensor::from_vec(input_batch(2, 224), (2, 3, 224, 224), &candle_core::Device::Cpu)
-        .unwrap()
-        .write_npy(&npy)
-        .unwrap();
+    let npy = write_input_npy(dir.path());
     let cfg =
         r#"{"hidden": 64, "intermediate": 128, "layers": 2, "heads": 4, "patch": 16, "image": 224, "projection": 32}"#;
     let weights = format!("{DIR}/model.safetensors");
@@ -502,18 +501,7 @@ fn embed_and_encode_run_on_the_gpu_when_asked() {
     let out = dir.path().join("gpu.parquet");
     let log = common::ok(&embed(&["--device", "gpu"], &out));
     assert!(log.contains("encoding on GPU adapter"), "{log}");
-    let b: Vec<_> = unitedvln::dataset::open_part(&out, unitedvln::dataset::spec("embeddings").unwrap(), 16)
-        .unwrap()
-        .map(|b| b.unwrap())
-        .collect();
-    let emb = b[0].column_by_name("embedding").unwrap().as_any().downcast_ref::<FixedSizeListArray>().unwrap();
-    let got = emb.values().as_any().downcast_ref::<Float32Array>().unwrap().values().to_vec();
-    let gold = f32s(&format!("{DIR}/outputs.bin"));
-    for (g, w) in got.chunks(32).zip(gold[gold.len() - 64..].chunks(32)) {
-        let n = w.iter().map(|v| v * v).sum::<f32>().sqrt();
-        let w: Vec<f32> = w.iter().map(|v| v / n).collect();
-        assert!(max_abs(g, &w) < 1e-4, "embed --device gpu against transformers");
-    }
+    assert_embeddings_match_transformers(&out, "--device gpu");
     // Only the fused forward has a GPU path; asking for another on the GPU is refused.
     let r = embed(&["--device", "gpu", "--forward", "reference"], &dir.path().join("no.parquet"));
     assert!(!r.status.success());

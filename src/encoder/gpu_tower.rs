@@ -19,9 +19,7 @@
 //! fixed order, so a given adapter gives the same bits on every run; across adapters (and
 //! against the CPU) the rounding differs, within the tolerance `tests/gpu_clip.rs` checks.
 
-use std::sync::mpsc;
-
-use anyhow::{anyhow, bail, Context, Result};
+use anyhow::{bail, Result};
 use bytemuck::{Pod, Zeroable};
 use candle_core::{Device, Tensor};
 use wgpu::util::DeviceExt;
@@ -432,7 +430,8 @@ impl GpuTower {
         }
         // The class token of each image (row stride T·D) through the post-layernorm.
         self.layer_norm(&mut enc, &x, &pooled, &self.post_layernorm_gpu, n, d, t * d, d)?;
-        let out = self.read(enc, &[(&x, per[2]), (&pooled, per[8])])?;
+        let out: Vec<f32> =
+            crate::gpu::submit_and_read(&self.device, &self.queue, enc, &[(&x, 0, per[2]), (&pooled, 0, per[8])])?;
         let (l, p) = out.split_at((per[2] / 4) as usize);
         Ok((l.to_vec(), p.to_vec()))
     }
@@ -520,7 +519,6 @@ impl GpuTower {
         )
     }
 
-    /// One compute pass: the params uniform at binding 0, `buffers` at their numbers.
     fn dispatch(
         &self,
         enc: &mut wgpu::CommandEncoder,
@@ -529,67 +527,6 @@ impl GpuTower {
         buffers: &[(u32, &wgpu::Buffer)],
         groups: [u32; 3],
     ) -> Result<()> {
-        if groups.contains(&0) {
-            return Ok(());
-        }
-        if groups.iter().any(|&g| g > self.max_groups) {
-            bail!(
-                "GPU CLIP: a dispatch of {} × {} × {} workgroups exceeds adapter {}'s {} per dimension",
-                groups[0],
-                groups[1],
-                groups[2],
-                self.adapter.name,
-                self.max_groups
-            );
-        }
-        let params = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-            label: Some("params"),
-            contents: params,
-            usage: wgpu::BufferUsages::UNIFORM,
-        });
-        let mut entries = vec![wgpu::BindGroupEntry { binding: 0, resource: params.as_entire_binding() }];
-        for (k, b) in buffers {
-            entries.push(wgpu::BindGroupEntry { binding: *k, resource: b.as_entire_binding() });
-        }
-        let bind = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: None,
-            layout: &pipeline.get_bind_group_layout(0),
-            entries: &entries,
-        });
-        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: None, timestamp_writes: None });
-        pass.set_pipeline(pipeline);
-        pass.set_bind_group(0, &bind, &[]);
-        pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
-        Ok(())
-    }
-
-    /// Submits `enc` with copies of each (buffer, bytes) into one readback buffer, waits,
-    /// and returns their f32s back to back.
-    fn read(&self, mut enc: wgpu::CommandEncoder, pieces: &[(&wgpu::Buffer, u64)]) -> Result<Vec<f32>> {
-        let total: u64 = pieces.iter().map(|p| p.1).sum();
-        let out = self.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("readback"),
-            size: total.max(4),
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
-        let mut at = 0;
-        for &(buffer, bytes) in pieces {
-            enc.copy_buffer_to_buffer(buffer, 0, &out, at, bytes);
-            at += bytes;
-        }
-        self.queue.submit([enc.finish()]);
-        let (tx, rx) = mpsc::channel();
-        out.slice(..).map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
-        self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| anyhow!("GPU wait: {e}"))?;
-        rx.recv().context("GPU readback lost")?.map_err(|e| anyhow!("GPU readback: {e}"))?;
-        let data = {
-            let view = out.get_mapped_range(..).map_err(|e| anyhow!("GPU readback: {e}"))?;
-            bytemuck::cast_slice::<u8, f32>(&view)[..(total / 4) as usize].to_vec()
-        };
-        out.unmap();
-        Ok(data)
+        crate::gpu::dispatch(&self.device, enc, pipeline, (params, buffers), groups, ("GPU CLIP", self.max_groups))
     }
 }

@@ -13,7 +13,6 @@ use std::sync::{mpsc, Mutex};
 
 use anyhow::{anyhow, bail, Context, Result};
 use bytemuck::{Pod, Zeroable};
-use wgpu::util::DeviceExt;
 
 pub use crate::gpu::AdapterDescription;
 
@@ -225,35 +224,8 @@ impl GpuSplatter {
     /// Copies each (buffer, offset, bytes) piece into one readback buffer, submits `enc`,
     /// waits for the queue and returns the pieces' u32s back to back. (A previous chunk's
     /// pending image readback is mapped by the same wait.)
-    fn submit_and_read(&self, mut enc: wgpu::CommandEncoder, pieces: &[(&wgpu::Buffer, u64, u64)]) -> Result<Vec<u32>> {
-        let total: u64 = pieces.iter().map(|p| p.2).sum();
-        let out = self.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("readback"),
-            size: total.max(4),
-            usage: READBACK,
-            mapped_at_creation: false,
-        });
-        let mut at = 0;
-        for &(buffer, offset, bytes) in pieces {
-            if bytes > 0 {
-                enc.copy_buffer_to_buffer(buffer, offset, &out, at, bytes);
-            }
-            at += bytes;
-        }
-        self.queue.submit([enc.finish()]);
-        let (tx, rx) = mpsc::channel();
-        out.slice(..).map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
-        self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| anyhow!("GPU wait: {e}"))?;
-        rx.recv().context("GPU readback lost")?.map_err(|e| anyhow!("GPU readback: {e}"))?;
-        let mut data = {
-            let view = out.get_mapped_range(..).map_err(|e| anyhow!("GPU readback: {e}"))?;
-            bytemuck::cast_slice::<u8, u32>(&view).to_vec()
-        };
-        out.unmap();
-        data.truncate((total / 4) as usize);
-        Ok(data)
+    fn submit_and_read(&self, enc: wgpu::CommandEncoder, pieces: &[(&wgpu::Buffer, u64, u64)]) -> Result<Vec<u32>> {
+        crate::gpu::submit_and_read(&self.device, &self.queue, enc, pieces)
     }
 
     /// The largest storage binding this splatter uses, in bytes.
@@ -656,34 +628,8 @@ impl GpuSplatter {
         x: u32,
         y: u32,
     ) -> Result<()> {
-        if x == 0 || y == 0 {
-            return Ok(());
-        }
-        if x > self.max_groups || y > self.max_groups {
-            bail!(
-                "GPU splat: a dispatch of {x} × {y} workgroups exceeds the adapter's {} per dimension",
-                self.max_groups
-            );
-        }
-        let params_b = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-            label: Some("params"),
-            contents: bytemuck::bytes_of(params),
-            usage: wgpu::BufferUsages::UNIFORM,
-        });
-        let mut entries = vec![wgpu::BindGroupEntry { binding: 0, resource: params_b.as_entire_binding() }];
-        for (k, b) in buffers {
-            entries.push(wgpu::BindGroupEntry { binding: *k, resource: b.as_entire_binding() });
-        }
-        let bind = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: None,
-            layout: &pipeline.get_bind_group_layout(0),
-            entries: &entries,
-        });
-        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: None, timestamp_writes: None });
-        pass.set_pipeline(pipeline);
-        pass.set_bind_group(0, &bind, &[]);
-        pass.dispatch_workgroups(x, y, 1);
-        Ok(())
+        let params = bytemuck::bytes_of(params);
+        crate::gpu::dispatch(&self.device, enc, pipeline, (params, buffers), [x, y, 1], ("GPU splat", self.max_groups))
     }
 }
 
