@@ -305,13 +305,23 @@ fn configuration_errors_stop_the_run_before_anything_is_written() {
     assert!(err.contains("not a readable safetensors file"), "{err}");
     assert!(!out.exists(), "nothing written");
 
-    // --device gpu with no adapter fails before the six CPU stages before render.
+    // --device gpu (render.device and encoder.device) with no adapter fails before anything
+    // runs: at encode's check, the first stage that needs the GPU, not when encode starts.
     let p = common::write_pipeline(dir.path(), "tiny.toml", common::TINY);
     let no_driver = [("VK_ICD_FILENAMES", "/nonexistent"), ("VK_DRIVER_FILES", "/nonexistent")];
     let r = common::unitedvln_env(
         &["run", p.to_str().unwrap(), "--out", out.to_str().unwrap(), "--device", "gpu"],
         &no_driver,
     );
+    assert!(!r.status.success());
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(err.contains("no GPU adapter") && err.contains("stage encode: encoder.device = gpu"), "{err}");
+    assert!(!out.exists(), "nothing written");
+    // render.device alone is checked the same way.
+    assert!(!common::TINY.contains("[render]"), "data_samples/tiny.toml has a [render] table now");
+    let toml = format!("{}\n[render]\ndevice = \"gpu\"\n", common::TINY);
+    let p = common::write_pipeline(dir.path(), "tiny-gpu.toml", &toml);
+    let r = common::unitedvln_env(&["run", p.to_str().unwrap(), "--out", out.to_str().unwrap()], &no_driver);
     assert!(!r.status.success());
     let err = String::from_utf8_lossy(&r.stderr);
     assert!(err.contains("no GPU adapter") && err.contains("stage render"), "{err}");
