@@ -155,6 +155,19 @@ pub fn build_kernel(device: &wgpu::Device, source: &str, entry: &str) -> Result<
     Ok(pipeline)
 }
 
+/// Runs `f` inside out-of-memory and validation error scopes, so that a wgpu error of its
+/// work is returned (as `what: the error`) instead of passing for a result.
+pub fn catching_errors<T>(device: &wgpu::Device, what: &str, f: impl FnOnce() -> Result<T>) -> Result<T> {
+    let oom = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+    let validation = device.push_error_scope(wgpu::ErrorFilter::Validation);
+    let out = f();
+    let errors = [pollster::block_on(validation.pop()), pollster::block_on(oom.pop())];
+    match errors.into_iter().flatten().next() {
+        Some(e) => Err(anyhow!("{what}: {e}")),
+        None => out,
+    }
+}
+
 /// One compute pass: `params` as the uniform at binding 0, `buffers` at their numbers, over
 /// `groups` workgroups. `what` names the caller in errors ("GPU splat", "GPU CLIP").
 pub fn dispatch(

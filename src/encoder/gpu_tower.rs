@@ -282,23 +282,13 @@ impl GpuTower {
         let chunk = self.chunk_images()?;
         let mut last = Vec::with_capacity(b * t * d);
         let mut pooled = Vec::with_capacity(b * d);
-        let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
-        let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let mut run = || -> Result<()> {
-            for start in (0..b).step_by(chunk.max(1)) {
+        crate::gpu::catching_errors(&self.device, &format!("GPU CLIP on {}", self.adapter.name), || {
+            for start in (0..b).step_by(chunk) {
                 let n = chunk.min(b - start);
-                let (l, p) = self.forward_chunk(&px[start * per_image..(start + n) * per_image], n)?;
-                last.extend_from_slice(&l);
-                pooled.extend_from_slice(&p);
+                self.forward_chunk(&px[start * per_image..(start + n) * per_image], n, (&mut last, &mut pooled))?;
             }
             Ok(())
-        };
-        let out = run();
-        let errors = [pollster::block_on(validation.pop()), pollster::block_on(oom.pop())];
-        if let Some(e) = errors.into_iter().flatten().next() {
-            bail!("GPU CLIP on {}: {e}", self.adapter.name);
-        }
-        out?;
+        })?;
         Ok((Tensor::from_vec(last, (b, t, d), &Device::Cpu)?, Tensor::from_vec(pooled, (b, d), &Device::Cpu)?))
     }
 
@@ -311,8 +301,9 @@ impl GpuTower {
         })
     }
 
-    /// One submission of `n` images: their tokens and pooled rows, read back.
-    fn forward_chunk(&self, px: &[f32], n: usize) -> Result<(Vec<f32>, Vec<f32>)> {
+    /// One submission of `n` images: their tokens and pooled rows, read back and appended
+    /// to `last` and `pooled`.
+    fn forward_chunk(&self, px: &[f32], n: usize, (last, pooled): (&mut Vec<f32>, &mut Vec<f32>)) -> Result<()> {
         let c = &self.config;
         let (d, f, heads, p, s, g) = (c.hidden, c.intermediate, c.heads, c.patch, c.image, c.grid());
         let (g2, t, hd) = (g * g, g * g + 1, c.hidden / c.heads);
@@ -345,7 +336,7 @@ impl GpuTower {
         let attn = self.buffer("attention", per[5]);
         let scores = self.buffer("scores", per[6]);
         let mlp = self.buffer("mlp", per[7]);
-        let pooled = self.buffer("pooled", per[8]);
+        let pooled_rows = self.buffer("pooled", per[8]);
         let mut enc = self.device.create_command_encoder(&Default::default());
         let rows = n * t;
         let plain =
@@ -429,11 +420,13 @@ impl GpuTower {
             )?;
         }
         // The class token of each image (row stride T·D) through the post-layernorm.
-        self.layer_norm(&mut enc, &x, &pooled, &self.post_layernorm_gpu, n, d, t * d, d)?;
+        self.layer_norm(&mut enc, &x, &pooled_rows, &self.post_layernorm_gpu, n, d, t * d, d)?;
         let out: Vec<f32> =
-            crate::gpu::submit_and_read(&self.device, &self.queue, enc, &[(&x, 0, per[2]), (&pooled, 0, per[8])])?;
+            crate::gpu::submit_and_read(&self.device, &self.queue, enc, &[(&x, 0, per[2]), (&pooled_rows, 0, per[8])])?;
         let (l, p) = out.split_at((per[2] / 4) as usize);
-        Ok((l.to_vec(), p.to_vec()))
+        last.extend_from_slice(l);
+        pooled.extend_from_slice(p);
+        Ok(())
     }
 
     #[allow(clippy::too_many_arguments)]

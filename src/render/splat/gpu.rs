@@ -257,14 +257,8 @@ impl GpuSplatter {
         scenes: &[(&Gaussians, &[SplatCamera])],
         settings: &SplatSettings,
     ) -> Result<Vec<Vec<SplatImage>>> {
-        let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
-        let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let out = self.render_batch(scenes, settings);
-        let errors = [pollster::block_on(validation.pop()), pollster::block_on(oom.pop())];
-        let out = match errors.into_iter().flatten().next() {
-            Some(e) => Err(anyhow!("GPU splat on {}: {e}", self.adapter.name)),
-            None => out,
-        };
+        let what = format!("GPU splat on {}", self.adapter.name);
+        let out = crate::gpu::catching_errors(&self.device, &what, || self.render_batch(scenes, settings));
         if out.is_err() {
             // A failed batch may leave buffers mapped or invalid: start the next afresh.
             self.pool.lock().expect("buffer pool").buffers.clear();
