@@ -6,9 +6,14 @@
 //! Cells hold their points' positions beside the indices: a query reads each cell as one
 //! run of memory instead of one load per point from B_t's arrival-ordered array, which on
 //! a long episode is far larger than the caches (12 more bytes per survivor).
+//!
+//! Each cell is kept sorted by x ([`PointGrid::sort_cells`] after inserting), so a query
+//! walks a cell outwards from its own x and stops once |Δx| alone rules out the rest:
+//! observed surfaces pile up hundreds of points in a cell as an episode re-observes them,
+//! and most of them lie too far along x to matter.
 
 use super::d2;
-use super::CellMap;
+use super::{CellMap, CellSet};
 
 pub type Cell = [i32; 3];
 
@@ -22,7 +27,10 @@ pub struct Entry {
 #[derive(Clone)]
 pub struct PointGrid {
     cell: f64,
+    /// Each cell's points ascending by x, except in the cells listed in `unsorted`.
     cells: CellMap<Cell, Vec<Entry>>,
+    /// Cells appended to since the last [`PointGrid::sort_cells`].
+    unsorted: CellSet<Cell>,
     len: usize,
 }
 
@@ -31,7 +39,7 @@ impl PointGrid {
     /// a few times the typical K-th neighbour distance is a good choice.
     pub fn new(cell: f64) -> Self {
         assert!(cell > 0.0 && cell.is_finite(), "grid cell edge must be positive");
-        PointGrid { cell, cells: CellMap::default(), len: 0 }
+        PointGrid { cell, cells: CellMap::default(), unsorted: CellSet::default(), len: 0 }
     }
 
     pub fn cell_edge(&self) -> f64 {
@@ -84,9 +92,23 @@ impl PointGrid {
         false
     }
 
+    /// Adds a point; [`Self::sort_cells`] must follow before the next block query.
     pub fn insert(&mut self, index: u32, p: &[f32; 3]) {
-        self.cells.entry(self.cell_of(p)).or_default().push(Entry { index, p: *p });
+        let cell = self.cell_of(p);
+        self.cells.entry(cell).or_default().push(Entry { index, p: *p });
+        self.unsorted.insert(cell);
         self.len += 1;
+    }
+
+    /// Restores every cell's x order after inserts (only the cells inserted into are sorted).
+    /// The stable sort finds the sorted run a cell already holds, so it sorts only the
+    /// appended tail and merges: linear in the cell, not n log n.
+    pub fn sort_cells(&mut self) {
+        for cell in self.unsorted.drain() {
+            if let Some(list) = self.cells.get_mut(&cell) {
+                list.sort_by(|a, b| a.p[0].total_cmp(&b.p[0]));
+            }
+        }
     }
 
     /// Removes `indices` (each present once); `points` gives their positions.
@@ -215,6 +237,7 @@ impl PointGrid {
 
     /// The points of the 27 cells around `centre`, looked up once for every query from it.
     pub fn block(&self, centre: Cell) -> Block<'_> {
+        debug_assert!(self.unsorted.is_empty(), "PointGrid::sort_cells after inserting, before block queries");
         let mut cells: [&[Entry]; 27] = [&[]; 27];
         for (slot, cell) in cells.iter_mut().enumerate() {
             let d = slot_offset(slot);
@@ -235,7 +258,7 @@ impl PointGrid {
             return Some(best);
         }
         let c = block.centre;
-        offer(block.cells[13], p, me, k, &mut best);
+        offer_sorted(block.cells[13], p, me, k, &mut best);
         let mut shell = [(0f64, 0u8); 26];
         let mut n = 0;
         for slot in 0..27u8 {
@@ -251,7 +274,7 @@ impl PointGrid {
             if beyond(box_d2, &best, k) {
                 break;
             }
-            offer(block.cells[slot as usize], p, me, k, &mut best);
+            offer_sorted(block.cells[slot as usize], p, me, k, &mut best);
         }
         self.settled(p, c, 1, &best, k).then_some(best)
     }
@@ -321,24 +344,66 @@ fn beyond(box_d2: f64, best: &[(f32, u32)], k: usize) -> bool {
     best.len() == k && box_d2 * (1.0 - 1e-5) > best[k - 1].0 as f64
 }
 
+/// Whether a point `dx` away along x alone (f64 of the f32 coordinates) has an f32 d² strictly
+/// above `bound`: d² rounds down by at most a few parts in 10⁷, inside the margin, and the
+/// floor keeps |Δx| far above where its f32 square could underflow.
+#[inline]
+fn beyond_along_x(dx: f64, bound: f32) -> bool {
+    dx * dx > bound as f64 * (1.0 + 1e-5) + 1e-30
+}
+
+/// Cells up to this long are scanned whole by [`offer_sorted`].
+const SHORT_CELL: usize = 32;
+
+/// [`offer`] for a cell sorted by x: from `p`'s x outwards in both directions, each
+/// direction stopping once |Δx| alone puts a point beyond the full `best` (so are all after
+/// it). Offers a subset of the points that contains every one `offer` would keep, so `best`
+/// ends the same.
+#[inline]
+fn offer_sorted(list: &[Entry], p: &[f32; 3], me: u32, k: usize, best: &mut Vec<(f32, u32)>) {
+    // A short cell is cheaper to scan whole than to search and walk.
+    if list.len() <= SHORT_CELL {
+        return offer(list, p, me, k, best);
+    }
+    let x = p[0];
+    let mid = list.partition_point(|q| q.p[0] < x);
+    for q in &list[mid..] {
+        if best.len() == k && beyond_along_x(q.p[0] as f64 - x as f64, best[k - 1].0) {
+            break;
+        }
+        offer_one(q, p, me, k, best);
+    }
+    for q in list[..mid].iter().rev() {
+        if best.len() == k && beyond_along_x(x as f64 - q.p[0] as f64, best[k - 1].0) {
+            break;
+        }
+        offer_one(q, p, me, k, best);
+    }
+}
+
 /// Offers `list` to the sorted `best` (at most `k` by (d², index)), `me` left out.
 #[inline]
 fn offer(list: &[Entry], p: &[f32; 3], me: u32, k: usize, best: &mut Vec<(f32, u32)>) {
     for q in list {
-        if q.index == me {
-            continue;
-        }
-        let e = (d2(p, &q.p), q.index);
-        if best.len() == k {
-            let last = best[k - 1];
-            if e.0.total_cmp(&last.0).then(e.1.cmp(&last.1)).is_ge() {
-                continue;
-            }
-            best.pop();
-        }
-        let at = best.partition_point(|b| b.0.total_cmp(&e.0).then(b.1.cmp(&e.1)).is_lt());
-        best.insert(at, e);
+        offer_one(q, p, me, k, best);
     }
+}
+
+#[inline(always)]
+fn offer_one(q: &Entry, p: &[f32; 3], me: u32, k: usize, best: &mut Vec<(f32, u32)>) {
+    if q.index == me {
+        return;
+    }
+    let e = (d2(p, &q.p), q.index);
+    if best.len() == k {
+        let last = best[k - 1];
+        if e.0.total_cmp(&last.0).then(e.1.cmp(&last.1)).is_ge() {
+            return;
+        }
+        best.pop();
+    }
+    let at = best.partition_point(|b| b.0.total_cmp(&e.0).then(b.1.cmp(&e.1)).is_lt());
+    best.insert(at, e);
 }
 
 #[cfg(test)]
@@ -385,6 +450,7 @@ mod tests {
             for (i, p) in points.iter().enumerate() {
                 grid.insert(i as u32, p);
             }
+            grid.sort_cells();
             for k in [1, 16] {
                 let mut settled = 0;
                 for me in 0..points.len() {

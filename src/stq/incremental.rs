@@ -13,7 +13,8 @@
 //!   re-queried, like the new survivors) or a new survivor is closer than its K-th
 //!   neighbour (then the newcomers, found in a grid of this step's new survivors, are
 //!   merged into its list); only survivors in grid cells next to a change, and the few
-//!   whose K-th ball is wider than a cell, are looked at;
+//!   whose K-th ball is wider than a cell (kept as a list while rows are written, not found
+//!   by a pass over B_t), are looked at, and their lists are rewritten in place;
 //! - peak flags (K density lookups per survivor) and the Γ quantile (a parallel histogram,
 //!   then one select in a bin) are recomputed over all survivors every step: both are
 //!   linear passes, cheap next to the neighbour queries.
@@ -28,20 +29,71 @@ use super::{CellMap, CellSet};
 
 type Voxel = (i32, i32, i32);
 
-/// Recomputed neighbour lists of one batch of survivors: `k` entries per id, and the
-/// density from them (computed where the list is, in parallel).
+/// Per-task buffers of the neighbour update, reused from survivor to survivor.
 #[derive(Default)]
-struct Rows {
-    ids: Vec<u32>,
-    density: Vec<f32>,
-    lists: Vec<(f32, u32)>,
+struct Scratch {
+    /// The survivor's list at the last step.
+    kept: Vec<(f32, u32)>,
+    /// Newcomers within its K-th distance.
+    fresh: Vec<(f32, u32)>,
+    merged: Vec<(f32, u32)>,
+    /// (survivor, now wide) for each wide flag that changes.
+    flips: Vec<(u32, bool)>,
 }
 
-impl Rows {
-    fn push(&mut self, i: u32, nb: &[(f32, u32)]) {
-        self.ids.push(i);
-        self.density.push(density_of(nb));
-        self.lists.extend_from_slice(nb);
+/// The neighbour lists (`kk` slots a point) and densities of B_t, read and written in place
+/// by parallel tasks. Each survivor lies in one cell of the survivor grid, and the wide
+/// survivors the update visits lie outside the cells it visits, so giving each task one cell
+/// (or a chunk of those wide survivors) gives every row to one task: no row is read or
+/// written by two tasks, which is what the `unsafe` methods require of their callers.
+struct RowSlots<'a> {
+    lists: *mut (f32, u32),
+    density: *mut f32,
+    points: usize,
+    kk: usize,
+    _owns: std::marker::PhantomData<&'a mut [(f32, u32)]>,
+}
+
+// SAFETY: the tasks touch disjoint rows (see above); the pointers outlive them by `'a`.
+unsafe impl Sync for RowSlots<'_> {}
+
+impl<'a> RowSlots<'a> {
+    fn new(lists: &'a mut [(f32, u32)], density: &'a mut [f32], kk: usize) -> Self {
+        assert_eq!(lists.len(), density.len() * kk, "kk list slots a point");
+        RowSlots {
+            lists: lists.as_mut_ptr(),
+            density: density.as_mut_ptr(),
+            points: density.len(),
+            kk,
+            _owns: std::marker::PhantomData,
+        }
+    }
+
+    /// The first `k` entries of row `i`.
+    ///
+    /// # Safety
+    /// No other task writes row `i` while the slice lives.
+    unsafe fn read(&self, i: usize, k: usize) -> &[(f32, u32)] {
+        assert!(i < self.points && k <= self.kk);
+        std::slice::from_raw_parts(self.lists.add(i * self.kk), k)
+    }
+
+    /// Sets row `i`'s first entries to `nb` and its density.
+    ///
+    /// # Safety
+    /// No other task reads or writes row `i` meanwhile.
+    unsafe fn write(&self, i: usize, nb: &[(f32, u32)], density: f32) {
+        assert!(i < self.points && nb.len() <= self.kk);
+        std::ptr::copy_nonoverlapping(nb.as_ptr(), self.lists.add(i * self.kk), nb.len());
+        *self.density.add(i) = density;
+    }
+
+    /// Asks for row `i`'s cache lines (a hint; reads nothing).
+    ///
+    /// # Safety
+    /// As [`Self::read`].
+    unsafe fn prefetch(&self, i: usize) {
+        prefetch(self.read(i, self.kk));
     }
 }
 
@@ -63,6 +115,12 @@ pub struct IncrementalStq {
     /// positions, scattered over B_t.
     neighbours: Vec<(f32, u32)>,
     density: Vec<f32>,
+    /// Survivors whose K-th ball reaches past one cell edge of the survivor grid
+    /// ([`is_wide`]), as a flag per point and a list, kept up to date as rows are written so
+    /// that finding them is not a pass over B_t. Valid for the cell edge `wide_edge`.
+    wide: Vec<bool>,
+    wide_ids: Vec<u32>,
+    wide_edge: f64,
 }
 
 /// A copy with the same spare capacity as the original (a derived clone would have none), so
@@ -86,6 +144,9 @@ impl Clone for IncrementalStq {
             k: self.k,
             neighbours: spare(&self.neighbours),
             density: spare(&self.density),
+            wide: spare(&self.wide),
+            wide_ids: spare(&self.wide_ids),
+            wide_edge: self.wide_edge,
         }
     }
 }
@@ -105,6 +166,9 @@ impl IncrementalStq {
             k: 0,
             neighbours: Vec::new(),
             density: Vec::new(),
+            wide: Vec::new(),
+            wide_ids: Vec::new(),
+            wide_edge: f64::NAN,
         }
     }
 
@@ -124,6 +188,7 @@ impl IncrementalStq {
         self.searched.resize(n, false);
         self.neighbours.resize(n * kk, (0.0, 0));
         self.density.resize(n, 0.0);
+        self.wide.resize(n, false);
 
         let (entering, leaving) = self.move_window(&centre);
         let flipped = self.update_occupancy(&entering, &leaving);
@@ -237,19 +302,46 @@ impl IncrementalStq {
     /// Returns the survivors' ids, ascending.
     fn update_neighbours(&mut self, added: &[u32], removed: &[u32]) -> Vec<u32> {
         self.survivors.remove(removed, &self.xyz);
+        for &i in removed {
+            self.wide[i as usize] = false;
+        }
         for &i in added {
             self.survivors.insert(i, &self.xyz[i as usize]);
         }
+        self.survivors.sort_cells();
         let n = self.survivors.len();
         let k = if n == 0 { 0 } else { self.params.k.min(n - 1) };
         let all: Vec<u32> = self.survivor_ids();
         self.tune_grid(&all, k);
-        let kk = self.params.k;
+        let edge = self.survivors.cell_edge();
+        let requery_all = k != self.k;
+        let changes = !added.is_empty() || !removed.is_empty();
+        if !requery_all && !changes {
+            return all;
+        }
+        if !requery_all && self.wide_edge != edge {
+            self.find_wide(&all);
+        }
+        // The lists are written in place by the tasks below, each the only one to read or
+        // write its rows; taken out of `self` so nothing else reaches them meanwhile.
+        let mut neighbours = std::mem::take(&mut self.neighbours);
+        let mut density = std::mem::take(&mut self.density);
+        let slots = RowSlots::new(&mut neighbours, &mut density, self.params.k);
+        let this = &*self;
         let grid = &self.survivors;
         let query = |block: &Block, e: &Entry| {
-            grid.nearest_in_block(block, &e.p, e.index, k).unwrap_or_else(|| grid.nearest(&self.xyz, e.index, k))
+            grid.nearest_in_block(block, &e.p, e.index, k).unwrap_or_else(|| grid.nearest(&this.xyz, e.index, k))
         };
-        let rows: Vec<Rows> = if k != self.k {
+        // Writes survivor `i`'s new list and notes when its wide flag flips.
+        let write = |i: u32, nb: &[(f32, u32)], flips: &mut Vec<(u32, bool)>| {
+            // SAFETY: row `i` belongs to the calling task alone (see `RowSlots`).
+            unsafe { slots.write(i as usize, nb, density_of(nb)) };
+            let wide = k > 0 && is_wide(nb[k - 1].0, edge);
+            if wide != this.wide[i as usize] {
+                flips.push((i, wide));
+            }
+        };
+        let flips: Vec<Vec<(u32, bool)>> = if requery_all {
             // Every survivor re-queried, cell by cell: the 27 cells around are looked up once.
             let cells: Vec<Cell> = grid.cells().copied().collect();
             cells
@@ -257,90 +349,99 @@ impl IncrementalStq {
                 .with_min_len(16)
                 .map(|c| {
                     let block = grid.block(*c);
-                    let mut rows = Rows::default();
+                    let mut flips = Vec::new();
                     for e in block.own() {
-                        rows.push(e.index, &query(&block, e));
+                        write(e.index, &query(&block, e), &mut flips);
                     }
-                    rows
+                    flips
                 })
                 .collect()
-        } else if added.is_empty() && removed.is_empty() {
-            Vec::new()
         } else {
-            let mut is_added = vec![false; self.xyz.len()];
+            let mut is_added = vec![false; this.xyz.len()];
             for &i in added {
                 is_added[i as usize] = true;
             }
-            let mut is_removed = vec![false; self.xyz.len()];
+            let mut is_removed = vec![false; this.xyz.len()];
             for &i in removed {
                 is_removed[i as usize] = true;
             }
-            let mut newcomers = PointGrid::new(self.survivors.cell_edge());
+            let mut newcomers = PointGrid::new(edge);
             for &i in added {
-                newcomers.insert(i, &self.xyz[i as usize]);
+                newcomers.insert(i, &this.xyz[i as usize]);
             }
-            let old = self.k;
-            let (cells, wide) = self.candidates(&all, added, removed);
-            let update = |i: u32, blocks: Option<(&Block, &Block)>| {
-                let list = &self.neighbours[i as usize * kk..i as usize * kk + old];
-                if is_added[i as usize] || (!removed.is_empty() && list.iter().any(|&(_, j)| is_removed[j as usize])) {
-                    let e = Entry { index: i, p: self.xyz[i as usize] };
-                    return Some((
-                        i,
-                        match blocks {
-                            Some((_, block)) => query(block, &e),
-                            None => grid.nearest(&self.xyz, i, k),
-                        },
-                    ));
+            newcomers.sort_cells();
+            let old = this.k;
+            let (cells, wide) = this.candidates(added, removed);
+            // Survivor `e`'s list if it changes: re-queried when it is new or lost a
+            // neighbour, the newcomers merged in otherwise. `e` carries the position, so
+            // B_t's arrival-ordered array is not read.
+            let update = |e: &Entry, blocks: Option<(&Block, &Block)>, scratch: &mut Scratch| {
+                let i = e.index as usize;
+                if !is_added[i] {
+                    scratch.kept.clear();
+                    // SAFETY: row `i` belongs to the calling task alone.
+                    scratch.kept.extend_from_slice(unsafe { slots.read(i, old) });
                 }
-                self.merge_newcomers(i, &newcomers, blocks.map(|b| b.0)).map(|nb| (i, nb))
+                if is_added[i] || (!removed.is_empty() && scratch.kept.iter().any(|&(_, j)| is_removed[j as usize])) {
+                    let nb = match blocks {
+                        Some((_, block)) => query(block, e),
+                        None => grid.nearest(&this.xyz, e.index, k),
+                    };
+                    write(e.index, &nb, &mut scratch.flips);
+                } else if this.merge_newcomers(e, &newcomers, blocks.map(|b| b.0), scratch) {
+                    let merged = std::mem::take(&mut scratch.merged);
+                    write(e.index, &merged, &mut scratch.flips);
+                    scratch.merged = merged;
+                }
             };
             let update = &update;
             let newcomers = &newcomers;
-            let mut rows: Vec<Rows> = cells
+            let mut flips: Vec<Vec<(u32, bool)>> = cells
                 .par_iter()
                 .with_min_len(16)
                 .map(|c| {
                     let near = newcomers.block(*c);
                     let block = grid.block(*c);
-                    let mut rows = Rows::default();
+                    let mut scratch = Scratch::default();
                     // The cell's survivors' lists lie scattered over an array of up to a
                     // gigabyte: ask for all those that will be read (an added survivor's is
                     // re-queried, not read) before reading the first, so their cache misses
                     // overlap instead of queueing one by one.
                     for e in block.own().iter().filter(|e| !is_added[e.index as usize]) {
-                        prefetch(&self.neighbours[e.index as usize * kk..(e.index as usize + 1) * kk]);
+                        // SAFETY: the cell's rows belong to this task.
+                        unsafe { slots.prefetch(e.index as usize) };
                     }
                     for e in block.own() {
-                        if let Some((i, nb)) = update(e.index, Some((&near, &block))) {
-                            rows.push(i, &nb);
-                        }
+                        update(e, Some((&near, &block)), &mut scratch);
                     }
-                    rows
+                    scratch.flips
                 })
                 .collect();
-            rows.par_extend(wide.par_chunks(256).map(|chunk| {
-                let mut rows = Rows::default();
+            flips.par_extend(wide.par_chunks(256).map(|chunk| {
+                let mut scratch = Scratch::default();
                 for &i in chunk {
-                    if let Some((i, nb)) = update(i, None) {
-                        rows.push(i, &nb);
-                    }
+                    update(&Entry { index: i, p: this.xyz[i as usize] }, None, &mut scratch);
                 }
-                rows
+                scratch.flips
             }));
-            rows
+            flips
         };
+        drop(slots);
+        self.neighbours = neighbours;
+        self.density = density;
         self.k = k;
-        for rows in rows {
-            for (r, (&i, &density)) in rows.ids.iter().zip(&rows.density).enumerate() {
-                if let Some(&ahead) = rows.ids.get(r + 8) {
-                    prefetch(&self.neighbours[ahead as usize * kk..(ahead as usize + 1) * kk]);
-                }
-                let (i, nb) = (i as usize, &rows.lists[r * k..(r + 1) * k]);
-                self.density[i] = density;
-                self.neighbours[i * kk..i * kk + k].copy_from_slice(nb);
+        // Every row whose K-th changed was written above, against this edge.
+        let mut became_wide = Vec::new();
+        for (i, wide) in flips.into_iter().flatten() {
+            self.wide[i as usize] = wide;
+            if wide {
+                became_wide.push(i);
             }
         }
+        let flags = &self.wide;
+        self.wide_ids.retain(|&i| flags[i as usize]);
+        self.wide_ids.extend(became_wide);
+        self.wide_edge = edge;
         all
     }
 
@@ -351,7 +452,7 @@ impl IncrementalStq {
     /// changed, so skipping it is exact; on a long episode most of B_t is skipped this way
     /// instead of being looked at point by point. Returned as the touched cells that hold
     /// survivors, and the wide survivors outside them.
-    fn candidates(&self, all: &[u32], added: &[u32], removed: &[u32]) -> (Vec<Cell>, Vec<u32>) {
+    fn candidates(&self, added: &[u32], removed: &[u32]) -> (Vec<Cell>, Vec<u32>) {
         let grid = &self.survivors;
         let changed: CellSet<Cell> =
             added.iter().chain(removed).map(|&i| grid.cell_of(&self.xyz[i as usize])).collect();
@@ -367,35 +468,49 @@ impl IncrementalStq {
             }
         }
         let cells: Vec<Cell> = touched.iter().filter(|c| !grid.points_of_cell(c).is_empty()).copied().collect();
-        // The margin keeps the ball's cell range within the neighbours whatever the rounding
-        // of the divisions in `cells_of_ball`.
-        let reach = grid.cell_edge() * (1.0 - 1e-6);
-        let wide: Vec<u32> = all
-            .par_iter()
-            .with_min_len(4096)
-            .filter(|&&i| {
-                kth_ball_radius(self.kth(i)) >= reach && !touched.contains(&grid.cell_of(&self.xyz[i as usize]))
-            })
+        debug_assert_eq!(self.wide_edge, grid.cell_edge());
+        let wide: Vec<u32> = self
+            .wide_ids
+            .iter()
             .copied()
+            .filter(|&i| !touched.contains(&grid.cell_of(&self.xyz[i as usize])))
             .collect();
         (cells, wide)
     }
 
-    /// The K nearest of survivor `i` with this step's newcomers merged in, or None when no
-    /// newcomer is within its K-th distance (a newcomer that enters the list has d² at most
-    /// the old K-th, so it lies in that closed ball). `near`, the newcomers around the
-    /// survivor's cell, saves the grid lookups when the ball stays within it.
-    fn merge_newcomers(&self, i: u32, newcomers: &PointGrid, near: Option<&Block>) -> Option<Vec<(f32, u32)>> {
-        let (k, kk) = (self.k, self.params.k);
-        if k == 0 {
-            return None;
+    /// The wide survivors ([`is_wide`]) for the grid's current cell edge, by a pass over all
+    /// of them: only when the edge has changed since they were last found.
+    fn find_wide(&mut self, all: &[u32]) {
+        let edge = self.survivors.cell_edge();
+        self.wide.iter_mut().for_each(|w| *w = false);
+        self.wide_ids = all.par_iter().with_min_len(4096).filter(|&&i| is_wide(self.kth(i), edge)).copied().collect();
+        for &i in &self.wide_ids {
+            self.wide[i as usize] = true;
         }
-        let p = &self.xyz[i as usize];
-        let kth = self.kth(i);
-        let last = self.neighbours[i as usize * kk + k - 1].1;
-        let (lo, hi) = newcomers.cells_of_ball(p, kth_ball_radius(kth));
-        let mut fresh: Vec<(f32, u32)> = Vec::new();
+        self.wide_edge = edge;
+    }
+
+    /// Merges this step's newcomers into survivor `e`'s list `scratch.kept` (its K nearest at
+    /// the last step) into `scratch.merged`; false when no newcomer is within its K-th
+    /// distance, so the list stands (a newcomer that enters the list has d² at most the old
+    /// K-th, so it lies in that closed ball). `near`, the newcomers around the survivor's
+    /// cell, saves the grid lookups when the ball stays within it.
+    fn merge_newcomers(&self, e: &Entry, newcomers: &PointGrid, near: Option<&Block>, scratch: &mut Scratch) -> bool {
+        let k = self.k;
+        if k == 0 {
+            return false;
+        }
+        let p = &e.p;
+        let Scratch { kept, fresh, merged, .. } = scratch;
+        let (kth, last) = kept[k - 1];
+        let radius = kth_ball_radius(kth);
+        let (lo, hi) = newcomers.cells_of_ball(p, radius);
+        fresh.clear();
+        // The newcomers' cells are sorted by x: only the slab |Δx| ≤ radius can be in the ball.
+        let (x_lo, x_hi) = (p[0] as f64 - radius, p[0] as f64 + radius);
         let mut offer = |list: &[Entry]| {
+            let list = &list[list.partition_point(|q| (q.p[0] as f64) < x_lo)..];
+            let list = &list[..list.partition_point(|q| (q.p[0] as f64) <= x_hi)];
             for q in list {
                 let e = (super::d2(p, &q.p), q.index);
                 if e.0.total_cmp(&kth).then(e.1.cmp(&last)).is_lt() {
@@ -413,25 +528,24 @@ impl IncrementalStq {
             }
         }
         if fresh.is_empty() {
-            return None;
+            return false;
         }
         // Both lists ascending by (d², index): merge them, keeping the first k.
         fresh.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        let kept = &self.neighbours[i as usize * kk..i as usize * kk + k];
-        let mut nb: Vec<(f32, u32)> = Vec::with_capacity(k);
+        merged.clear();
         let (mut a, mut b) = (0, 0);
-        while nb.len() < k {
+        while merged.len() < k {
             let take_fresh = b < fresh.len()
                 && (a == kept.len() || fresh[b].0.total_cmp(&kept[a].0).then(fresh[b].1.cmp(&kept[a].1)).is_lt());
             if take_fresh {
-                nb.push(fresh[b]);
+                merged.push(fresh[b]);
                 b += 1;
             } else {
-                nb.push(kept[a]);
+                merged.push(kept[a]);
                 a += 1;
             }
         }
-        Some(nb)
+        true
     }
 
     /// Rebuilds the survivor grid when its cell edge is off by more than 2× from 2.5× the
@@ -457,6 +571,7 @@ impl IncrementalStq {
             for &i in ids {
                 grid.insert(i, &self.xyz[i as usize]);
             }
+            grid.sort_cells();
             self.survivors = grid;
         }
     }
@@ -502,6 +617,14 @@ impl IncrementalStq {
         }
         out
     }
+}
+
+/// Whether a survivor whose k-th neighbour is `kth` (d²) away can have neighbours beyond the
+/// 27 cells around its own, of edge `edge`: such a survivor is looked at wherever the step's
+/// changes lie. The margin keeps the ball's cell range within the 27 whatever the rounding
+/// of the divisions in `cells_of_ball`.
+fn is_wide(kth: f32, edge: f64) -> bool {
+    kth_ball_radius(kth) >= edge * (1.0 - 1e-6)
 }
 
 /// A radius whose closed ball holds every point with `d2` at most `kth` (the f32 rounding of
