@@ -237,7 +237,7 @@ impl PointGrid {
 
     /// The points of the 27 cells around `centre`, looked up once for every query from it.
     pub fn block(&self, centre: Cell) -> Block<'_> {
-        debug_assert!(self.unsorted.is_empty(), "PointGrid::sort_cells after inserting, before block queries");
+        assert!(self.unsorted.is_empty(), "PointGrid::sort_cells after inserting, before block queries");
         let mut cells: [&[Entry]; 27] = [&[]; 27];
         for (slot, cell) in cells.iter_mut().enumerate() {
             let d = slot_offset(slot);
