@@ -111,6 +111,11 @@ impl PointGrid {
         }
     }
 
+    /// Queries rely on the x order: refused between inserts and [`Self::sort_cells`].
+    fn assert_sorted(&self) {
+        assert!(self.unsorted.is_empty(), "PointGrid::sort_cells after inserting, before queries");
+    }
+
     /// Removes `indices` (each present once); `points` gives their positions.
     pub fn remove(&mut self, indices: &[u32], points: &[[f32; 3]]) {
         let mut by_cell: CellMap<Cell, Vec<u32>> = CellMap::default();
@@ -131,11 +136,12 @@ impl PointGrid {
     }
 
     /// The `k` nearest points to `points[me]` other than `me`, ascending by (d², index):
-    /// the canonical K nearest, whatever order the cells hold them in. Scans cubic shells of
+    /// the canonical K nearest, whatever order equal distances come in. Scans cubic shells of
     /// cells outwards until the k-th is strictly closer than anything outside the shells;
     /// within a shell, cells nearest first, and a cell whose box is farther than the k-th
     /// found so far is neither looked up nor scanned (nothing in it can enter the list).
     pub fn nearest(&self, points: &[[f32; 3]], me: u32, k: usize) -> Vec<(f32, u32)> {
+        self.assert_sorted();
         let mut best: Vec<(f32, u32)> = Vec::with_capacity(k + 1);
         if k == 0 || self.len == 0 {
             return best;
@@ -150,7 +156,7 @@ impl PointGrid {
                 // cells far smaller than its K-th distance): offer every cell not scanned yet.
                 for (cell, list) in &self.cells {
                     if (0..3).any(|a| (cell[a] - c[a]).abs() >= r) {
-                        offer(list, p, me, k, &mut best);
+                        offer_sorted(list, p, me, k, &mut best);
                     }
                 }
                 return best;
@@ -226,7 +232,7 @@ impl PointGrid {
     /// Offers the points of one cell to the sorted `best` (at most `k`).
     fn scan(&self, cell: Cell, p: &[f32; 3], me: u32, k: usize, best: &mut Vec<(f32, u32)>) {
         if let Some(list) = self.cells.get(&cell) {
-            offer(list, p, me, k, best);
+            offer_sorted(list, p, me, k, best);
         }
     }
 
@@ -237,7 +243,7 @@ impl PointGrid {
 
     /// The points of the 27 cells around `centre`, looked up once for every query from it.
     pub fn block(&self, centre: Cell) -> Block<'_> {
-        assert!(self.unsorted.is_empty(), "PointGrid::sort_cells after inserting, before block queries");
+        self.assert_sorted();
         let mut cells: [&[Entry]; 27] = [&[]; 27];
         for (slot, cell) in cells.iter_mut().enumerate() {
             let d = slot_offset(slot);
@@ -350,6 +356,13 @@ fn beyond(box_d2: f64, best: &[(f32, u32)], k: usize) -> bool {
 #[inline]
 fn beyond_along_x(dx: f64, bound: f32) -> bool {
     dx * dx > bound as f64 * (1.0 + 1e-5) + 1e-30
+}
+
+/// The points of a cell's list (as [`PointGrid::block`] and [`PointGrid::any_in_box`] hand
+/// them out, sorted by x) with x in `lo..=hi`.
+pub fn x_slab(list: &[Entry], lo: f64, hi: f64) -> &[Entry] {
+    let list = &list[list.partition_point(|q| (q.p[0] as f64) < lo)..];
+    &list[..list.partition_point(|q| (q.p[0] as f64) <= hi)]
 }
 
 /// Cells up to this long are scanned whole by [`offer_sorted`].

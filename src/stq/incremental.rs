@@ -23,7 +23,7 @@
 
 use rayon::prelude::*;
 
-use super::grid::{prefetch, Block, Cell, Entry, PointGrid};
+use super::grid::{prefetch, x_slab, Block, Cell, Entry, PointGrid};
 use super::{density_of, eq4_neighbourhood, near_occupied, quantile, voxel_key, within_radius, StqParams, StqResult};
 use super::{CellMap, CellSet};
 
@@ -389,9 +389,7 @@ impl IncrementalStq {
                     };
                     write(e.index, &nb, &mut scratch.flips);
                 } else if this.merge_newcomers(e, &newcomers, blocks.map(|b| b.0), scratch) {
-                    let merged = std::mem::take(&mut scratch.merged);
-                    write(e.index, &merged, &mut scratch.flips);
-                    scratch.merged = merged;
+                    write(e.index, &scratch.merged, &mut scratch.flips);
                 }
             };
             let update = &update;
@@ -509,9 +507,7 @@ impl IncrementalStq {
         // The newcomers' cells are sorted by x: only the slab |Δx| ≤ radius can be in the ball.
         let (x_lo, x_hi) = (p[0] as f64 - radius, p[0] as f64 + radius);
         let mut offer = |list: &[Entry]| {
-            let list = &list[list.partition_point(|q| (q.p[0] as f64) < x_lo)..];
-            let list = &list[..list.partition_point(|q| (q.p[0] as f64) <= x_hi)];
-            for q in list {
+            for q in x_slab(list, x_lo, x_hi) {
                 let e = (super::d2(p, &q.p), q.index);
                 if e.0.total_cmp(&kth).then(e.1.cmp(&last)).is_lt() {
                     fresh.push(e);
