@@ -378,6 +378,82 @@ fn search_then_query_equals_dense_where_skipped_samples_have_no_neighbours() {
     assert!(values(&a.rendered.opacity).iter().any(|&o| o > 0.01));
 }
 
+/// Brute force over the whole cloud: the `k` nearest within `radius` of `p`, by (distance,
+/// index), and the distance of the nearest point.
+fn brute_force_neighbours(cloud: &FeatureCloud, p: &[f64; 3], k: usize, radius: f64) -> (Vec<(f64, u32)>, f64) {
+    let mut all: Vec<(f64, u32)> = (0..cloud.len())
+        .map(|i| {
+            let h = cloud.xyz[i];
+            let d = ((h[0] as f64 - p[0]).powi(2) + (h[1] as f64 - p[1]).powi(2) + (h[2] as f64 - p[2]).powi(2)).sqrt();
+            (d, i as u32)
+        })
+        .collect();
+    all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    let nearest = all.first().map_or(f64::INFINITY, |e| e.0);
+    (all.into_iter().filter(|e| e.0 <= radius).take(k).collect(), nearest)
+}
+
+#[test]
+fn every_sample_gets_the_brute_force_neighbours_and_the_search_keeps_exactly_the_occupied() {
+    // A dense cloud (K saturated for long stretches, so each query is bounded by the last
+    // full sample's K-th distance) around the cameras, with duplicated points for ties.
+    let mut rng = ChaCha8Rng::seed_from_u64(41);
+    let mut cloud = FeatureCloud { width: 2, ..FeatureCloud::default() };
+    for i in 0..1500 {
+        let p: [f32; 3] = if i % 30 == 29 {
+            cloud.xyz[i - 7]
+        } else {
+            [rng.random_range(-3.0..3.0), rng.random_range(0.0..2.5), rng.random_range(-6.0..2.0)]
+        };
+        cloud.push(p, 0.0, 0.1, &[0.0, 0.0]);
+    }
+    let cameras = [camera(0.0), camera(2.1), camera(-1.2)];
+    let rays = RayGrid::new(&cameras, 3);
+    let index = CloudIndex::new(&cloud);
+    for (k, radius, search_radius, sampling) in [
+        (8, 0.6, 0.6, Sampling::SearchThenQuery),
+        (8, 0.6, 0.6, Sampling::Dense),
+        (4, 0.5, 0.8, Sampling::SearchThenQuery),
+        (12, 0.8, 0.3, Sampling::SearchThenQuery),
+    ] {
+        let settings = VolumeSettings {
+            rays: 3,
+            samples: 128,
+            far: 8.0,
+            neighbours: k,
+            query_radius: radius,
+            search_radius,
+            sampling,
+            ..VolumeSettings::default()
+        };
+        let samples = sample_rays(&index, &rays, &settings);
+        let (mut full, mut kept) = (0, 0);
+        let mut at = 0;
+        for r in 0..rays.len() {
+            for j in 0..settings.samples {
+                let depth = 8.0 * j as f64 / (settings.samples - 1) as f64;
+                let p = rays.point(r, depth);
+                let (want, nearest) = brute_force_neighbours(&cloud, &p, k, radius);
+                let occupied = sampling == Sampling::Dense || nearest <= search_radius;
+                let slot = (r * settings.samples + j) as u32;
+                let here = at < samples.len() && samples.slot[at] == slot;
+                assert_eq!(here, occupied, "{sampling:?} k {k}: ray {r} sample {j} kept {here}, occupied {occupied}");
+                if !here {
+                    continue;
+                }
+                let got: Vec<u32> = samples.neighbours(at).map(|e| samples.point[e]).collect();
+                let want_ids: Vec<u32> = want.iter().map(|e| e.1).collect();
+                assert_eq!(got, want_ids, "{sampling:?} k {k}: ray {r} sample {j}");
+                full += usize::from(want.len() == k);
+                kept += 1;
+                at += 1;
+            }
+        }
+        assert_eq!(at, samples.len());
+        assert!(full > 150, "{sampling:?} k {k}: only {full} of {kept} samples have K neighbours");
+    }
+}
+
 #[test]
 fn hnr_peaks_and_picks_follow_its_rule_on_hand_built_densities() {
     let x = [0.1, 0.5, 0.2, 0.2, 0.9, 0.9, 0.9, 0.3, 0.3, 0.4, 0.35, 0.35, 0.6, 0.1, 0.1, 0.8];

@@ -379,7 +379,7 @@ impl VolumeNet {
                             *p += ga * m;
                         }
                     }
-                    let o = b3o + pre.iter().zip(&u3).map(|(p, u)| p.max(0.0) * u).sum::<f32>();
+                    let o = b3o + relu_dot(pre, &u3);
                     density += w * (o.max(0.0) + (-o.abs()).exp().ln_1p());
                 }
                 *sig = density;
@@ -589,6 +589,21 @@ impl VolumeNet {
 }
 
 /// softplus(x) = max(x, 0) + log(1 + exp(−|x|)), stable for any x.
+/// Σ ReLU(p_i)·u_i in four interleaved partial sums: a sequential f32 sum cannot be
+/// vectorised (its order is fixed), this one can, and its order is fixed too.
+#[inline]
+fn relu_dot(p: &[f32], u: &[f32]) -> f32 {
+    let mut lanes = [0f32; 4];
+    let (pc, uc) = (p.chunks_exact(4), u.chunks_exact(4));
+    let tail: f32 = pc.remainder().iter().zip(uc.remainder()).map(|(p, u)| p.max(0.0) * u).sum();
+    for (p, u) in pc.zip(uc) {
+        for l in 0..4 {
+            lanes[l] += p[l].max(0.0) * u[l];
+        }
+    }
+    (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]) + tail
+}
+
 fn softplus(x: &Tensor) -> Result<Tensor> {
     Ok((x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?)?)
 }

@@ -7,7 +7,14 @@
 //!   inequality), so whole stretches of empty space cost one query. The answer is the exact
 //!   one (the bound only skips questions), so skipped samples are exactly those with no
 //!   neighbour within R̂.
-//! - *Query*: the K nearest points within R (kiddo), ordered by (distance, index).
+//! - *Query*: the K nearest points within R (kiddo), ordered by (distance, index), ties
+//!   to the lower index exactly as a brute-force search has them (the tree's own K-nearest
+//!   search may drop a duplicate point with the lower index at the K-th place, so the ball
+//!   of the K-th distance is collected whole and sorted in f64). Along a ray, a sample
+//!   after one with K neighbours searches only the ball of radius (that sample's K-th
+//!   distance + the distance between the two): by the triangle inequality it holds K
+//!   points, so one radius search of a ball barely wider than the answer replaces a
+//!   K-nearest search of the ball of R.
 //! - Each neighbour k of a sample p gets Eq. 9's weight c_k = s_k·w_k/Σw, w_k =
 //!   1/‖h_k − p‖, and the geometric code φ1 reads: (h_k − p in the view's camera frame,
 //!   sin and cos of θ_k − ψ with ψ the ray's yaw, s_k).
@@ -64,19 +71,44 @@ impl<'a> CloudIndex<'a> {
     }
 
     /// The `k` nearest points within `radius` of `p` (distance ≤ radius), as (distance,
-    /// index) ascending, ties to the lower index.
+    /// index) ascending, ties to the lower index: the brute-force answer in f64.
     pub fn nearest_within(&self, p: &[f64; 3], k: usize, radius: f64) -> Vec<(f64, u32)> {
-        let (Some(tree), Some(k)) = (&self.tree, NonZeroUsize::new(k)) else { return Vec::new() };
+        self.nearest_within_bounded(p, k, radius, radius)
+    }
+
+    /// [`CloudIndex::nearest_within`] for a caller that knows `k` points within `bound` of
+    /// `p`: the tree searches only that ball.
+    pub fn nearest_within_bounded(&self, p: &[f64; 3], k: usize, radius: f64, bound: f64) -> Vec<(f64, u32)> {
+        let (Some(tree), Some(more)) = (&self.tree, NonZeroUsize::new(k + 1)) else { return Vec::new() };
+        if k == 0 {
+            return Vec::new();
+        }
         let q = [p[0] as f32, p[1] as f32, p[2] as f32];
-        // The radius bound (with a margin for f32) prunes the tree; the exact test is below.
-        let bound = ((radius * (1.0 + 1e-5) + 1e-5).powi(2)) as f32;
-        let found = tree.query(&q).nearest_n::<SquaredEuclidean<f32>>(k).within(bound).unsorted().execute();
-        let mut out: Vec<(f64, u32)> = found
-            .iter()
-            .map(|r| (self.distance(r.item as usize, p), r.item as u32))
-            .filter(|&(d, _)| d <= radius)
-            .collect();
-        out.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        // The tree measures in f32: its balls get a margin, the answer is decided in f64.
+        let ball2 = |d: f64| ((d * (1.0 + 1e-5) + 1e-5).powi(2)) as f32;
+        let exact = |items: &mut dyn Iterator<Item = u32>| -> Vec<(f64, u32)> {
+            let mut out: Vec<(f64, u32)> = items.map(|i| (self.distance(i as usize, p), i)).collect();
+            out.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            out
+        };
+        // K + 1 by the tree's f32 distances: every point it leaves out is at least as far as
+        // the (K+1)-th in f32, so none can take the K-th place unless the K-th and (K+1)-th
+        // are within f32 rounding of each other (duplicate points are).
+        let found = tree
+            .query(&q)
+            .nearest_n::<SquaredEuclidean<f32>>(more)
+            .within(ball2(bound.min(radius)))
+            .unsorted()
+            .execute();
+        let mut out = exact(&mut found.iter().map(|r| r.item));
+        let scale = p.iter().fold(1.0f64, |m, &x| m.max(x.abs()));
+        if out.len() > k && out[k].0 - out[k - 1].0 <= 1e-4 * scale {
+            // A possible tie at the K-th place: the ball of the K-th distance, whole.
+            let all = tree.query(&q).within::<SquaredEuclidean<f32>>(ball2(out[k - 1].0)).unsorted().execute();
+            out = exact(&mut all.iter().map(|r| r.item));
+        }
+        out.truncate(k);
+        out.retain(|&(d, _)| d <= radius);
         out
     }
 }
@@ -259,6 +291,20 @@ pub fn sample_rays(index: &CloudIndex, rays: &RayGrid, settings: &VolumeSettings
         .map(|r| {
             let mut part = RayPart::default();
             let base = (r * slots) as u32;
+            // The last sample with K neighbours and its K-th distance: by the triangle
+            // inequality a later sample's K-th distance is at most that plus the distance
+            // between them, so its query searches only that ball.
+            let mut full: Option<([f64; 3], f64)> = None;
+            let query = |p: &[f64; 3], full: &mut Option<([f64; 3], f64)>| {
+                let bound = full.map_or(radius, |(q, d)| {
+                    d + ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
+                });
+                let found = index.nearest_within_bounded(p, k, radius, bound);
+                if found.len() == k {
+                    *full = Some((*p, found[k - 1].0));
+                }
+                found
+            };
             match settings.sampling {
                 Sampling::SearchThenQuery | Sampling::Dense => {
                     let mut j = 0;
@@ -270,7 +316,7 @@ pub fn sample_rays(index: &CloudIndex, rays: &RayGrid, settings: &VolumeSettings
                         // a neighbour within R ≤ R̂ settles the search.
                         let mut neighbours = Vec::new();
                         if search && query_settles && prev_occupied {
-                            neighbours = index.nearest_within(&p, k, radius);
+                            neighbours = query(&p, &mut full);
                         }
                         if neighbours.is_empty() {
                             if let Some(next) = skip_to(r, j, &p) {
@@ -279,7 +325,7 @@ pub fn sample_rays(index: &CloudIndex, rays: &RayGrid, settings: &VolumeSettings
                                 continue;
                             }
                             if !(search && query_settles && prev_occupied) {
-                                neighbours = index.nearest_within(&p, k, radius);
+                                neighbours = query(&p, &mut full);
                             }
                         }
                         prev_occupied = true;
@@ -298,7 +344,7 @@ pub fn sample_rays(index: &CloudIndex, rays: &RayGrid, settings: &VolumeSettings
                             continue;
                         }
                         part.queried += 1;
-                        found[j] = index.nearest_within(&p, k, radius);
+                        found[j] = query(&p, &mut full);
                         j += 1;
                     }
                     let density: Vec<f64> = found
