@@ -188,6 +188,21 @@ struct ReferenceRay {
     occupied: usize,
 }
 
+/// Brute force over the whole cloud: the `k` nearest within `radius` of `p`, by (distance,
+/// index), and the distance of the nearest point.
+fn brute_force_neighbours(cloud: &FeatureCloud, p: &[f64; 3], k: usize, radius: f64) -> (Vec<(f64, u32)>, f64) {
+    let mut all: Vec<(f64, u32)> = (0..cloud.len())
+        .map(|i| {
+            let h = cloud.xyz[i];
+            let d = ((h[0] as f64 - p[0]).powi(2) + (h[1] as f64 - p[1]).powi(2) + (h[2] as f64 - p[2]).powi(2)).sqrt();
+            (d, i as u32)
+        })
+        .collect();
+    all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    let nearest = all.first().map_or(f64::INFINITY, |e| e.0);
+    (all.into_iter().filter(|e| e.0 <= radius).take(k).collect(), nearest)
+}
+
 /// One ray rendered from the equations: every one of the `samples` uniform planar depths,
 /// neighbours by scanning every point, skipped when none is within R.
 fn reference_ray(
@@ -213,17 +228,7 @@ fn reference_ray(
     for j in 0..s.samples {
         let t = s.near + spacing * j as f64;
         let p = [o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]];
-        let mut near: Vec<(f64, usize)> = (0..cloud.len())
-            .map(|i| {
-                let h = cloud.xyz[i];
-                let dist =
-                    ((h[0] as f64 - p[0]).powi(2) + (h[1] as f64 - p[1]).powi(2) + (h[2] as f64 - p[2]).powi(2)).sqrt();
-                (dist, i)
-            })
-            .filter(|&(dist, _)| dist <= s.query_radius)
-            .collect();
-        near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        near.truncate(s.neighbours);
+        let (near, _) = brute_force_neighbours(cloud, &p, s.neighbours, s.query_radius);
         if near.is_empty() {
             continue; // σ = 0: the sample neither adds nor absorbs.
         }
@@ -232,6 +237,7 @@ fn reference_ray(
         let mut f_prime = vec![0.0; r.cfg.width];
         let mut sigma = 0.0;
         for &(dist, i) in &near {
+            let i = i as usize;
             let h = cloud.xyz[i];
             let delta = [h[0] as f64 - p[0], h[1] as f64 - p[1], h[2] as f64 - p[2]];
             // Camera frame: the transpose of the camera-to-world rotation.
@@ -376,21 +382,6 @@ fn search_then_query_equals_dense_where_skipped_samples_have_no_neighbours() {
         }
     }
     assert!(values(&a.rendered.opacity).iter().any(|&o| o > 0.01));
-}
-
-/// Brute force over the whole cloud: the `k` nearest within `radius` of `p`, by (distance,
-/// index), and the distance of the nearest point.
-fn brute_force_neighbours(cloud: &FeatureCloud, p: &[f64; 3], k: usize, radius: f64) -> (Vec<(f64, u32)>, f64) {
-    let mut all: Vec<(f64, u32)> = (0..cloud.len())
-        .map(|i| {
-            let h = cloud.xyz[i];
-            let d = ((h[0] as f64 - p[0]).powi(2) + (h[1] as f64 - p[1]).powi(2) + (h[2] as f64 - p[2]).powi(2)).sqrt();
-            (d, i as u32)
-        })
-        .collect();
-    all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-    let nearest = all.first().map_or(f64::INFINITY, |e| e.0);
-    (all.into_iter().filter(|e| e.0 <= radius).take(k).collect(), nearest)
 }
 
 #[test]

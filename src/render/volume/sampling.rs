@@ -79,36 +79,39 @@ impl<'a> CloudIndex<'a> {
     /// [`CloudIndex::nearest_within`] for a caller that knows `k` points within `bound` of
     /// `p`: the tree searches only that ball.
     pub fn nearest_within_bounded(&self, p: &[f64; 3], k: usize, radius: f64, bound: f64) -> Vec<(f64, u32)> {
-        let (Some(tree), Some(more)) = (&self.tree, NonZeroUsize::new(k + 1)) else { return Vec::new() };
+        let Some(tree) = &self.tree else { return Vec::new() };
         if k == 0 {
             return Vec::new();
         }
         let q = [p[0] as f32, p[1] as f32, p[2] as f32];
         // The tree measures in f32: its balls get a margin, the answer is decided in f64.
         let ball2 = |d: f64| ((d * (1.0 + 1e-5) + 1e-5).powi(2)) as f32;
-        let exact = |items: &mut dyn Iterator<Item = u32>| -> Vec<(f64, u32)> {
-            let mut out: Vec<(f64, u32)> = items.map(|i| (self.distance(i as usize, p), i)).collect();
-            out.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-            out
-        };
         // K + 1 by the tree's f32 distances: every point it leaves out is at least as far as
         // the (K+1)-th in f32, so none can take the K-th place unless the K-th and (K+1)-th
         // are within f32 rounding of each other (duplicate points are).
+        let more = NonZeroUsize::new(k + 1).expect("k + 1 > 0");
         let found = tree
             .query(&q)
             .nearest_n::<SquaredEuclidean<f32>>(more)
             .within(ball2(bound.min(radius)))
             .unsorted()
             .execute();
-        let mut out = exact(&mut found.iter().map(|r| r.item));
+        let mut out = self.by_distance(p, found.iter().map(|r| r.item));
         let scale = p.iter().fold(1.0f64, |m, &x| m.max(x.abs()));
         if out.len() > k && out[k].0 - out[k - 1].0 <= 1e-4 * scale {
             // A possible tie at the K-th place: the ball of the K-th distance, whole.
             let all = tree.query(&q).within::<SquaredEuclidean<f32>>(ball2(out[k - 1].0)).unsorted().execute();
-            out = exact(&mut all.iter().map(|r| r.item));
+            out = self.by_distance(p, all.iter().map(|r| r.item));
         }
         out.truncate(k);
         out.retain(|&(d, _)| d <= radius);
+        out
+    }
+
+    /// `points` with their exact distances to `p`, ascending by (distance, index).
+    fn by_distance(&self, p: &[f64; 3], points: impl Iterator<Item = u32>) -> Vec<(f64, u32)> {
+        let mut out: Vec<(f64, u32)> = points.map(|i| (self.distance(i as usize, p), i)).collect();
+        out.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
         out
     }
 }
