@@ -249,6 +249,34 @@ fn incremental_tracks_survivors_whose_neighbours_lie_beyond_a_cell() {
     assert!(after.iter().all(|d| !before.contains(d)), "its density changed: {before:?} → {after:?}");
 }
 
+/// A wide survivor's peak flag flips though its own list stands and nothing changed in the
+/// cells around it: a cluster of 8 points (millimetre cells, set by a dense blob 3 m away)
+/// whose K nearest reach a group 0.3 m off and four groups 0.4 m off; its densest point is a
+/// peak. Then 12 points 0.2 m beyond the near group (0.5 m from the cluster, outside its K-th
+/// ball) make that group denser than the cluster: the cluster's densest point is no longer a
+/// peak, and only its being wide says to look at it again.
+#[test]
+fn incremental_recomputes_the_peak_flag_of_a_wide_survivor_whose_neighbour_densifies() {
+    let params = StqParams::default();
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let group = |at: [f32; 3], n: usize, rng: &mut ChaCha8Rng| -> Vec<[f32; 3]> {
+        (0..n).map(|_| at.map(|v| v + rng.random_range(-0.01..0.01))).collect()
+    };
+    let mut first: Vec<[f32; 3]> = Vec::new();
+    first.extend(group([0.15, 0.15, 0.65], 8, &mut rng));
+    first.extend(group([0.45, 0.15, 0.65], 4, &mut rng));
+    for at in [[-0.25, 0.15, 0.65], [0.15, 0.55, 0.65], [0.15, -0.25, 0.65], [0.15, 0.15, 1.05]] {
+        first.extend(group(at, 4, &mut rng));
+    }
+    first.extend((0..2000).map(|_| [3.05 + rng.random_range(-0.01..0.01), 0.15 + rng.random_range(-0.01..0.01), 0.65]));
+    let second = group([0.65, 0.15, 0.65], 12, &mut rng);
+    let steps = vec![([0.15, 0.15, 0.3], first), ([0.15, 0.15, 0.3], second)];
+    let results = check_episode(&steps, &params);
+    let cluster_peaks = |r: &StqResult| r.keep.iter().zip(&r.peak).filter(|&(&i, &p)| i < 8 && p).count();
+    assert_eq!(cluster_peaks(&results[0]), 1, "the cluster's densest point is a peak at first");
+    assert_eq!(cluster_peaks(&results[1]), 0, "and not once the near group is denser");
+}
+
 #[test]
 fn incremental_matches_from_scratch_on_a_simulated_episode() {
     let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/pipelines/default.toml")).unwrap();

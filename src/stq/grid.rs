@@ -12,6 +12,8 @@
 //! observed surfaces pile up hundreds of points in a cell as an episode re-observes them,
 //! and most of them lie too far along x to matter.
 
+use rayon::prelude::*;
+
 use super::d2;
 use super::{CellMap, CellSet};
 
@@ -100,15 +102,41 @@ impl PointGrid {
         self.len += 1;
     }
 
+    /// Adds the points `indices` (ascending) of `points` at once: grouped by cell in
+    /// parallel, so each cell is looked up once, not once per point. The cells end as
+    /// [`Self::insert`] in index order would leave them; [`Self::sort_cells`] must follow.
+    pub fn insert_many(&mut self, indices: &[u32], points: &[[f32; 3]]) {
+        debug_assert!(indices.windows(2).all(|w| w[0] < w[1]), "indices ascending");
+        // In pieces, so a rebuild over all of B_t holds one piece's keys, not 28 bytes a point.
+        for piece in indices.chunks(1 << 20) {
+            let mut keyed: Vec<(Cell, Entry)> = piece
+                .par_iter()
+                .with_min_len(4096)
+                .map(|&i| {
+                    let p = points[i as usize];
+                    (self.cell_of(&p), Entry { index: i, p })
+                })
+                .collect();
+            // By cell, then index: each cell's run in insertion order.
+            keyed.par_sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.index.cmp(&b.1.index)));
+            for run in keyed.chunk_by(|a, b| a.0 == b.0) {
+                let cell = run[0].0;
+                self.cells.entry(cell).or_default().extend(run.iter().map(|(_, e)| *e));
+                self.unsorted.insert(cell);
+            }
+        }
+        self.len += indices.len();
+    }
+
     /// Restores every cell's x order after inserts (only the cells inserted into are sorted).
     /// The stable sort finds the sorted run a cell already holds, so it sorts only the
     /// appended tail and merges: linear in the cell, not n log n.
     pub fn sort_cells(&mut self) {
-        for cell in self.unsorted.drain() {
-            if let Some(list) = self.cells.get_mut(&cell) {
-                list.sort_by(|a, b| a.p[0].total_cmp(&b.p[0]));
-            }
-        }
+        // Taken out of the map to be sorted in parallel, then put back.
+        let mut lists: Vec<(Cell, Vec<Entry>)> =
+            self.unsorted.drain().filter_map(|c| self.cells.remove(&c).map(|list| (c, list))).collect();
+        lists.par_iter_mut().with_min_len(64).for_each(|(_, list)| list.sort_by(|a, b| a.p[0].total_cmp(&b.p[0])));
+        self.cells.extend(lists);
     }
 
     /// Queries rely on the x order: refused between inserts and [`Self::sort_cells`].
@@ -318,6 +346,20 @@ impl<'a> Block<'a> {
             }
         }
     }
+}
+
+/// The cells at or next to any of `cells` (the 27 around each), ascending, each once.
+pub fn cells_around(mut cells: Vec<Cell>) -> Vec<Cell> {
+    cells.par_sort_unstable();
+    cells.dedup();
+    let mut around: Vec<Cell> = cells
+        .par_iter()
+        .with_min_len(1024)
+        .flat_map_iter(|c| (0..27).map(move |n| [c[0] + n % 3 - 1, c[1] + (n / 3) % 3 - 1, c[2] + n / 9 - 1]))
+        .collect();
+    around.par_sort_unstable();
+    around.dedup();
+    around
 }
 
 /// Asks the CPU to bring `data`'s cache lines in (a hint: no effect on the results, and

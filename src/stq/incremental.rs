@@ -15,15 +15,17 @@
 //!   merged into its list); only survivors in grid cells next to a change, and the few
 //!   whose K-th ball is wider than a cell (kept as a list while rows are written, not found
 //!   by a pass over B_t), are looked at, and their lists are rewritten in place;
-//! - peak flags (K density lookups per survivor) and the Γ quantile (a parallel histogram,
-//!   then one select in a bin) are recomputed over all survivors every step: both are
-//!   linear passes, cheap next to the neighbour queries.
+//! - a peak flag (K density lookups) changes only where a list or a density changed: it is
+//!   kept per point and recomputed for the survivors in and next to the cells whose rows
+//!   were rewritten, and for the wide ones;
+//! - the Γ quantile (a parallel histogram, then one select in a bin) is recomputed over all
+//!   survivors every step: a linear pass, cheap next to the neighbour queries.
 //!
 //! [`search_then_query`]: super::search_then_query
 
 use rayon::prelude::*;
 
-use super::grid::{prefetch, x_slab, Block, Cell, Entry, PointGrid};
+use super::grid::{cells_around, prefetch, x_slab, Block, Cell, Entry, PointGrid};
 use super::{density_of, eq4_neighbourhood, near_occupied, quantile, voxel_key, within_radius, StqParams, StqResult};
 use super::{CellMap, CellSet};
 
@@ -39,6 +41,16 @@ struct Scratch {
     merged: Vec<(f32, u32)>,
     /// (survivor, now wide) for each wide flag that changes.
     flips: Vec<(u32, bool)>,
+    /// Rows written by the task.
+    writes: usize,
+}
+
+/// What one task of the neighbour update reports: its wide flags that changed, and the
+/// cells holding rows it rewrote.
+#[derive(Default)]
+struct Rewrites {
+    flips: Vec<(u32, bool)>,
+    cells: Vec<Cell>,
 }
 
 /// The neighbour lists (`kk` slots a point) and densities of B_t, read and written in place
@@ -115,6 +127,9 @@ pub struct IncrementalStq {
     /// positions, scattered over B_t.
     neighbours: Vec<(f32, u32)>,
     density: Vec<f32>,
+    /// Λ membership of each survivor at the last step (its density at least that of each of
+    /// its K nearest).
+    peak: Vec<bool>,
     /// Survivors whose K-th ball reaches past one cell edge of the survivor grid
     /// ([`is_wide`]), as a flag per point and a list, kept up to date as rows are written so
     /// that finding them is not a pass over B_t. Valid for the cell edge `wide_edge`.
@@ -144,6 +159,7 @@ impl Clone for IncrementalStq {
             k: self.k,
             neighbours: spare(&self.neighbours),
             density: spare(&self.density),
+            peak: spare(&self.peak),
             wide: spare(&self.wide),
             wide_ids: spare(&self.wide_ids),
             wide_edge: self.wide_edge,
@@ -166,6 +182,7 @@ impl IncrementalStq {
             k: 0,
             neighbours: Vec::new(),
             density: Vec::new(),
+            peak: Vec::new(),
             wide: Vec::new(),
             wide_ids: Vec::new(),
             wide_edge: f64::NAN,
@@ -188,6 +205,7 @@ impl IncrementalStq {
         self.searched.resize(n, false);
         self.neighbours.resize(n * kk, (0.0, 0));
         self.density.resize(n, 0.0);
+        self.peak.resize(n, false);
         self.wide.resize(n, false);
 
         let (entering, leaving) = self.move_window(&centre);
@@ -305,9 +323,7 @@ impl IncrementalStq {
         for &i in removed {
             self.wide[i as usize] = false;
         }
-        for &i in added {
-            self.survivors.insert(i, &self.xyz[i as usize]);
-        }
+        self.survivors.insert_many(added, &self.xyz);
         self.survivors.sort_cells();
         let n = self.survivors.len();
         let k = if n == 0 { 0 } else { self.params.k.min(n - 1) };
@@ -333,15 +349,16 @@ impl IncrementalStq {
             grid.nearest_in_block(block, &e.p, e.index, k).unwrap_or_else(|| grid.nearest(&this.xyz, e.index, k))
         };
         // Writes survivor `i`'s new list and notes when its wide flag flips.
-        let write = |i: u32, nb: &[(f32, u32)], flips: &mut Vec<(u32, bool)>| {
+        let write = |i: u32, nb: &[(f32, u32)], scratch: &mut Scratch| {
             // SAFETY: row `i` belongs to the calling task alone (see `RowSlots`).
             unsafe { slots.write(i as usize, nb, density_of(nb)) };
+            scratch.writes += 1;
             let wide = k > 0 && is_wide(nb[k - 1].0, edge);
             if wide != this.wide[i as usize] {
-                flips.push((i, wide));
+                scratch.flips.push((i, wide));
             }
         };
-        let flips: Vec<Vec<(u32, bool)>> = if requery_all {
+        let rewrites: Vec<Rewrites> = if requery_all {
             // Every survivor re-queried, cell by cell: the 27 cells around are looked up once.
             let cells: Vec<Cell> = grid.cells().copied().collect();
             cells
@@ -349,11 +366,11 @@ impl IncrementalStq {
                 .with_min_len(16)
                 .map(|c| {
                     let block = grid.block(*c);
-                    let mut flips = Vec::new();
+                    let mut scratch = Scratch::default();
                     for e in block.own() {
-                        write(e.index, &query(&block, e), &mut flips);
+                        write(e.index, &query(&block, e), &mut scratch);
                     }
-                    flips
+                    Rewrites { flips: scratch.flips, cells: vec![*c] }
                 })
                 .collect()
         } else {
@@ -366,9 +383,7 @@ impl IncrementalStq {
                 is_removed[i as usize] = true;
             }
             let mut newcomers = PointGrid::new(edge);
-            for &i in added {
-                newcomers.insert(i, &this.xyz[i as usize]);
-            }
+            newcomers.insert_many(added, &this.xyz);
             newcomers.sort_cells();
             let old = this.k;
             let (cells, wide) = this.candidates(added, removed);
@@ -387,14 +402,16 @@ impl IncrementalStq {
                         Some((_, block)) => query(block, e),
                         None => grid.nearest(&this.xyz, e.index, k),
                     };
-                    write(e.index, &nb, &mut scratch.flips);
+                    write(e.index, &nb, scratch);
                 } else if this.merge_newcomers(e, &newcomers, blocks.map(|b| b.0), scratch) {
-                    write(e.index, &scratch.merged, &mut scratch.flips);
+                    let merged = std::mem::take(&mut scratch.merged);
+                    write(e.index, &merged, scratch);
+                    scratch.merged = merged;
                 }
             };
             let update = &update;
             let newcomers = &newcomers;
-            let mut flips: Vec<Vec<(u32, bool)>> = cells
+            let mut rewrites: Vec<Rewrites> = cells
                 .par_iter()
                 .with_min_len(16)
                 .map(|c| {
@@ -412,17 +429,24 @@ impl IncrementalStq {
                     for e in block.own() {
                         update(e, Some((&near, &block)), &mut scratch);
                     }
-                    scratch.flips
+                    let cells = if scratch.writes > 0 { vec![*c] } else { Vec::new() };
+                    Rewrites { flips: scratch.flips, cells }
                 })
                 .collect();
-            flips.par_extend(wide.par_chunks(256).map(|chunk| {
+            rewrites.par_extend(wide.par_chunks(256).map(|chunk| {
                 let mut scratch = Scratch::default();
+                let mut cells = Vec::new();
                 for &i in chunk {
-                    update(&Entry { index: i, p: this.xyz[i as usize] }, None, &mut scratch);
+                    let e = Entry { index: i, p: this.xyz[i as usize] };
+                    let before = scratch.writes;
+                    update(&e, None, &mut scratch);
+                    if scratch.writes > before {
+                        cells.push(grid.cell_of(&e.p));
+                    }
                 }
-                scratch.flips
+                Rewrites { flips: scratch.flips, cells }
             }));
-            flips
+            rewrites
         };
         drop(slots);
         self.neighbours = neighbours;
@@ -430,48 +454,85 @@ impl IncrementalStq {
         self.k = k;
         // Every row whose K-th changed was written above, against this edge.
         let mut became_wide = Vec::new();
-        for (i, wide) in flips.into_iter().flatten() {
-            self.wide[i as usize] = wide;
-            if wide {
-                became_wide.push(i);
+        let mut written_cells = Vec::new();
+        for Rewrites { flips, cells } in rewrites {
+            written_cells.extend(cells);
+            for (i, wide) in flips {
+                self.wide[i as usize] = wide;
+                if wide {
+                    became_wide.push(i);
+                }
             }
         }
         let flags = &self.wide;
         self.wide_ids.retain(|&i| flags[i as usize]);
         self.wide_ids.extend(became_wide);
         self.wide_edge = edge;
+        if requery_all {
+            self.update_peaks(&all);
+        } else {
+            self.update_peaks(&self.peaks_to_update(written_cells));
+        }
         all
     }
 
-    /// The survivors whose K nearest this step's added and removed survivors can change, in
-    /// no particular order: those in a survivor-grid cell at or next to a cell that holds an
-    /// added or removed point, and those whose K-th ball reaches further than one cell edge.
-    /// Any other survivor's ball lies within its cell and the 26 around it, where nothing
-    /// changed, so skipping it is exact; on a long episode most of B_t is skipped this way
-    /// instead of being looked at point by point. Returned as the touched cells that hold
-    /// survivors, and the wide survivors outside them.
+    /// Whether survivor `i` is a peak: its density at least that of each of its K nearest.
+    fn is_peak(&self, i: u32) -> bool {
+        let (i, kk) = (i as usize, self.params.k);
+        let d = self.density[i];
+        self.neighbours[i * kk..i * kk + self.k].iter().all(|&(_, j)| d >= self.density[j as usize])
+    }
+
+    fn update_peaks(&mut self, ids: &[u32]) {
+        let flags: Vec<bool> = ids.par_iter().with_min_len(4096).map(|&i| self.is_peak(i)).collect();
+        for (&i, f) in ids.iter().zip(flags) {
+            self.peak[i as usize] = f;
+        }
+    }
+
+    /// The survivors whose peak flag can have changed, given the cells that hold every row
+    /// rewritten this step (each row's density changes only when it is rewritten). A
+    /// survivor that is not wide has its K nearest within its cell and the 26 around it, so
+    /// its flag can change only if one of those cells holds a rewritten row; a wide one is
+    /// always looked at. May list a survivor twice.
+    fn peaks_to_update(&self, written: Vec<Cell>) -> Vec<u32> {
+        let near = cells_around(written);
+        let grid = &self.survivors;
+        let mut ids: Vec<u32> = near
+            .par_iter()
+            .with_min_len(64)
+            .flat_map_iter(|c| grid.points_of_cell(c).iter().map(|e| e.index))
+            .collect();
+        ids.extend_from_slice(&self.wide_ids);
+        ids
+    }
+
+    /// The survivors whose K nearest this step's added and removed survivors can change:
+    /// those in a survivor-grid cell at or next to a cell that holds an added or removed
+    /// point, and those whose K-th ball reaches further than one cell edge. Any other
+    /// survivor's ball lies within its cell and the 26 around it, where nothing changed, so
+    /// skipping it is exact; on a long episode most of B_t is skipped this way instead of
+    /// being looked at point by point. Returned as the touched cells that hold survivors
+    /// (ascending, so neighbouring cells fall to the same task), and the wide survivors
+    /// outside them. The cell sets are sorted vectors built in parallel, not hash sets.
     fn candidates(&self, added: &[u32], removed: &[u32]) -> (Vec<Cell>, Vec<u32>) {
         let grid = &self.survivors;
-        let changed: CellSet<Cell> =
-            added.iter().chain(removed).map(|&i| grid.cell_of(&self.xyz[i as usize])).collect();
-        let mut touched: CellSet<Cell> = CellSet::default();
-        touched.reserve(changed.len() * 8);
-        for c in &changed {
-            for dx in -1..=1 {
-                for dy in -1..=1 {
-                    for dz in -1..=1 {
-                        touched.insert([c[0] + dx, c[1] + dy, c[2] + dz]);
-                    }
-                }
-            }
-        }
-        let cells: Vec<Cell> = touched.iter().filter(|c| !grid.points_of_cell(c).is_empty()).copied().collect();
+        let changed: Vec<Cell> = added
+            .par_iter()
+            .chain(removed.par_iter())
+            .with_min_len(4096)
+            .map(|&i| grid.cell_of(&self.xyz[i as usize]))
+            .collect();
+        let touched = cells_around(changed);
+        let cells: Vec<Cell> =
+            touched.par_iter().with_min_len(1024).filter(|c| !grid.points_of_cell(c).is_empty()).copied().collect();
         debug_assert_eq!(self.wide_edge, grid.cell_edge());
         let wide: Vec<u32> = self
             .wide_ids
-            .iter()
+            .par_iter()
+            .with_min_len(1024)
             .copied()
-            .filter(|&i| !touched.contains(&grid.cell_of(&self.xyz[i as usize])))
+            .filter(|&i| touched.binary_search(&grid.cell_of(&self.xyz[i as usize])).is_err())
             .collect();
         (cells, wide)
     }
@@ -564,9 +625,7 @@ impl IncrementalStq {
         let edge = self.survivors.cell_edge();
         if edge > 2.0 * target || edge < 0.5 * target {
             let mut grid = PointGrid::new(target);
-            for &i in ids {
-                grid.insert(i, &self.xyz[i as usize]);
-            }
+            grid.insert_many(ids, &self.xyz);
             grid.sort_cells();
             self.survivors = grid;
         }
@@ -591,19 +650,9 @@ impl IncrementalStq {
         }
         let dens: Vec<f32> = ids.par_iter().with_min_len(4096).map(|&i| self.density[i as usize]).collect();
         let threshold = quantile(&dens, self.params.density_quantile);
-        let (k, kk) = (self.k, self.params.k);
-        let flags: Vec<(bool, bool)> = ids
-            .par_iter()
-            .with_min_len(4096)
-            .map(|&i| {
-                let i = i as usize;
-                let d = self.density[i];
-                let peak = self.neighbours[i * kk..i * kk + k].iter().all(|&(_, j)| d >= self.density[j as usize]);
-                (d >= threshold, peak)
-            })
-            .collect();
         let mut out = StqResult { searched: ids.len(), threshold, ..StqResult::default() };
-        for ((&i, &d), &(dense, peak)) in ids.iter().zip(&dens).zip(&flags) {
+        for (&i, &d) in ids.iter().zip(&dens) {
+            let (dense, peak) = (d >= threshold, self.peak[i as usize]);
             if dense || peak {
                 out.keep.push(i as usize);
                 out.density.push(d);
