@@ -216,6 +216,11 @@ fn incremental_handles_a_step_with_nothing_occupied() {
     assert_eq!(results[2], StqResult::default());
 }
 
+/// `n` points within 1 cm of `at` (a voxel centre in the tests below, so they pass Eq. 4).
+fn group(at: [f32; 3], n: usize, rng: &mut ChaCha8Rng) -> Vec<[f32; 3]> {
+    (0..n).map(|_| at.map(|v| v + rng.random_range(-0.01..0.01))).collect()
+}
+
 /// Survivors whose K-th ball is far wider than a grid cell. A dense blob 3 m away sets a
 /// millimetre cell edge; a cluster of 8 points with four sparser groups 0.4 m around it
 /// (its K nearest reach them, and its densest point is a peak); then a group 0.2 m from the
@@ -225,10 +230,6 @@ fn incremental_handles_a_step_with_nothing_occupied() {
 fn incremental_tracks_survivors_whose_neighbours_lie_beyond_a_cell() {
     let params = StqParams::default();
     let mut rng = ChaCha8Rng::seed_from_u64(9);
-    // Points within 1 cm of a voxel centre, so they pass Eq. 4.
-    let group = |at: [f32; 3], n: usize, rng: &mut ChaCha8Rng| -> Vec<[f32; 3]> {
-        (0..n).map(|_| at.map(|v| v + rng.random_range(-0.01..0.01))).collect()
-    };
     let mut first: Vec<[f32; 3]> = Vec::new();
     first.extend(group([0.15, 0.15, 0.65], 8, &mut rng));
     for at in [[0.55, 0.15, 0.65], [-0.25, 0.15, 0.65], [0.15, 0.55, 0.65], [0.15, -0.25, 0.65]] {
@@ -259,9 +260,6 @@ fn incremental_tracks_survivors_whose_neighbours_lie_beyond_a_cell() {
 fn incremental_recomputes_the_peak_flag_of_a_wide_survivor_whose_neighbour_densifies() {
     let params = StqParams::default();
     let mut rng = ChaCha8Rng::seed_from_u64(21);
-    let group = |at: [f32; 3], n: usize, rng: &mut ChaCha8Rng| -> Vec<[f32; 3]> {
-        (0..n).map(|_| at.map(|v| v + rng.random_range(-0.01..0.01))).collect()
-    };
     let mut first: Vec<[f32; 3]> = Vec::new();
     first.extend(group([0.15, 0.15, 0.65], 8, &mut rng));
     first.extend(group([0.45, 0.15, 0.65], 4, &mut rng));

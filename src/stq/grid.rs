@@ -107,7 +107,8 @@ impl PointGrid {
     /// [`Self::insert`] in index order would leave them; [`Self::sort_cells`] must follow.
     pub fn insert_many(&mut self, indices: &[u32], points: &[[f32; 3]]) {
         debug_assert!(indices.windows(2).all(|w| w[0] < w[1]), "indices ascending");
-        // In pieces, so a rebuild over all of B_t holds one piece's keys, not 28 bytes a point.
+        // In pieces, so rebuilding the grid over all survivors holds one piece's keys, not 28
+        // bytes a point.
         for piece in indices.chunks(1 << 20) {
             let mut keyed: Vec<(Cell, Entry)> = piece
                 .par_iter()
@@ -523,6 +524,36 @@ mod tests {
                     assert!(settled > points.len() / 2, "edge {edge}, k {k}: {settled} settled by the block");
                 }
             }
+        }
+    }
+
+    /// `insert_many` leaves every cell as one-by-one inserts in index order do: same points,
+    /// same order (equal x included), over pieces and into cells that already hold points.
+    #[test]
+    fn insert_many_orders_cells_as_single_inserts() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        // Few distinct x values, so equal x within a cell is common; over 2²⁰ points in the
+        // first batch, so it is inserted in two pieces.
+        let points: Vec<[f32; 3]> = (0..(3 << 20) / 2 + 3000)
+            .map(|_| [rng.random_range(0..40) as f32 * 0.01, rng.random_range(0.0..0.3), rng.random_range(0.0..0.3)])
+            .collect();
+        let (first, second): (Vec<u32>, Vec<u32>) = (0..points.len() as u32).partition(|i| i % 3 != 0);
+        let mut one = PointGrid::new(0.05);
+        let mut many = PointGrid::new(0.05);
+        for ids in [&first, &second] {
+            for &i in ids.iter() {
+                one.insert(i, &points[i as usize]);
+            }
+            one.sort_cells();
+            many.insert_many(ids, &points);
+            many.sort_cells();
+        }
+        assert_eq!(one.len(), many.len());
+        assert_eq!(one.cells.len(), many.cells.len());
+        for (cell, list) in &one.cells {
+            let got: Vec<u32> = many.points_of_cell(cell).iter().map(|e| e.index).collect();
+            let want: Vec<u32> = list.iter().map(|e| e.index).collect();
+            assert_eq!(got, want, "cell {cell:?}");
         }
     }
 }

@@ -370,7 +370,8 @@ impl IncrementalStq {
                     for e in block.own() {
                         write(e.index, &query(&block, e), &mut scratch);
                     }
-                    Rewrites { flips: scratch.flips, cells: vec![*c] }
+                    // Every peak is recomputed after a full re-query: no cells to note.
+                    Rewrites { flips: scratch.flips, cells: Vec::new() }
                 })
                 .collect()
         } else {
@@ -513,8 +514,7 @@ impl IncrementalStq {
     /// survivor's ball lies within its cell and the 26 around it, where nothing changed, so
     /// skipping it is exact; on a long episode most of B_t is skipped this way instead of
     /// being looked at point by point. Returned as the touched cells that hold survivors
-    /// (ascending, so neighbouring cells fall to the same task), and the wide survivors
-    /// outside them. The cell sets are sorted vectors built in parallel, not hash sets.
+    /// (ascending), and the wide survivors outside them. The cell sets are sorted vectors built in parallel, not hash sets.
     fn candidates(&self, added: &[u32], removed: &[u32]) -> (Vec<Cell>, Vec<u32>) {
         let grid = &self.survivors;
         let changed: Vec<Cell> = added
