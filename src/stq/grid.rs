@@ -356,7 +356,7 @@ pub fn cells_around(mut cells: Vec<Cell>) -> Vec<Cell> {
     let mut around: Vec<Cell> = cells
         .par_iter()
         .with_min_len(1024)
-        .flat_map_iter(|c| (0..27).map(move |n| [c[0] + n % 3 - 1, c[1] + (n / 3) % 3 - 1, c[2] + n / 9 - 1]))
+        .flat_map_iter(|c| (0..27).map(slot_offset).map(move |d| [c[0] + d[0], c[1] + d[1], c[2] + d[2]]))
         .collect();
     around.par_sort_unstable();
     around.dedup();

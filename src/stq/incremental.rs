@@ -41,8 +41,6 @@ struct Scratch {
     merged: Vec<(f32, u32)>,
     /// (survivor, now wide) for each wide flag that changes.
     flips: Vec<(u32, bool)>,
-    /// Rows written by the task.
-    writes: usize,
 }
 
 /// What one task of the neighbour update reports: its wide flags that changed, and the
@@ -349,13 +347,12 @@ impl IncrementalStq {
             grid.nearest_in_block(block, &e.p, e.index, k).unwrap_or_else(|| grid.nearest(&this.xyz, e.index, k))
         };
         // Writes survivor `i`'s new list and notes when its wide flag flips.
-        let write = |i: u32, nb: &[(f32, u32)], scratch: &mut Scratch| {
+        let write = |i: u32, nb: &[(f32, u32)], flips: &mut Vec<(u32, bool)>| {
             // SAFETY: row `i` belongs to the calling task alone (see `RowSlots`).
             unsafe { slots.write(i as usize, nb, density_of(nb)) };
-            scratch.writes += 1;
             let wide = k > 0 && is_wide(nb[k - 1].0, edge);
             if wide != this.wide[i as usize] {
-                scratch.flips.push((i, wide));
+                flips.push((i, wide));
             }
         };
         let rewrites: Vec<Rewrites> = if requery_all {
@@ -366,12 +363,12 @@ impl IncrementalStq {
                 .with_min_len(16)
                 .map(|c| {
                     let block = grid.block(*c);
-                    let mut scratch = Scratch::default();
+                    let mut flips = Vec::new();
                     for e in block.own() {
-                        write(e.index, &query(&block, e), &mut scratch);
+                        write(e.index, &query(&block, e), &mut flips);
                     }
                     // Every peak is recomputed after a full re-query: no cells to note.
-                    Rewrites { flips: scratch.flips, cells: Vec::new() }
+                    Rewrites { flips, cells: Vec::new() }
                 })
                 .collect()
         } else {
@@ -390,8 +387,8 @@ impl IncrementalStq {
             let (cells, wide) = this.candidates(added, removed);
             // Survivor `e`'s list if it changes: re-queried when it is new or lost a
             // neighbour, the newcomers merged in otherwise. `e` carries the position, so
-            // B_t's arrival-ordered array is not read.
-            let update = |e: &Entry, blocks: Option<(&Block, &Block)>, scratch: &mut Scratch| {
+            // B_t's arrival-ordered array is not read. Returns whether the row was rewritten.
+            let update = |e: &Entry, blocks: Option<(&Block, &Block)>, scratch: &mut Scratch| -> bool {
                 let i = e.index as usize;
                 if !is_added[i] {
                     scratch.kept.clear();
@@ -403,11 +400,13 @@ impl IncrementalStq {
                         Some((_, block)) => query(block, e),
                         None => grid.nearest(&this.xyz, e.index, k),
                     };
-                    write(e.index, &nb, scratch);
+                    write(e.index, &nb, &mut scratch.flips);
+                    true
                 } else if this.merge_newcomers(e, &newcomers, blocks.map(|b| b.0), scratch) {
-                    let merged = std::mem::take(&mut scratch.merged);
-                    write(e.index, &merged, scratch);
-                    scratch.merged = merged;
+                    write(e.index, &scratch.merged, &mut scratch.flips);
+                    true
+                } else {
+                    false
                 }
             };
             let update = &update;
@@ -427,11 +426,11 @@ impl IncrementalStq {
                         // SAFETY: the cell's rows belong to this task.
                         unsafe { slots.prefetch(e.index as usize) };
                     }
+                    let mut wrote = false;
                     for e in block.own() {
-                        update(e, Some((&near, &block)), &mut scratch);
+                        wrote |= update(e, Some((&near, &block)), &mut scratch);
                     }
-                    let cells = if scratch.writes > 0 { vec![*c] } else { Vec::new() };
-                    Rewrites { flips: scratch.flips, cells }
+                    Rewrites { flips: scratch.flips, cells: if wrote { vec![*c] } else { Vec::new() } }
                 })
                 .collect();
             rewrites.par_extend(wide.par_chunks(256).map(|chunk| {
@@ -439,9 +438,7 @@ impl IncrementalStq {
                 let mut cells = Vec::new();
                 for &i in chunk {
                     let e = Entry { index: i, p: this.xyz[i as usize] };
-                    let before = scratch.writes;
-                    update(&e, None, &mut scratch);
-                    if scratch.writes > before {
+                    if update(&e, None, &mut scratch) {
                         cells.push(grid.cell_of(&e.p));
                     }
                 }

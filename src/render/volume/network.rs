@@ -588,7 +588,6 @@ impl VolumeNet {
     }
 }
 
-/// softplus(x) = max(x, 0) + log(1 + exp(−|x|)), stable for any x.
 /// Σ ReLU(p_i)·u_i in four interleaved partial sums: a sequential f32 sum cannot be
 /// vectorised (its order is fixed), this one can, and its order is fixed too.
 #[inline]
@@ -604,6 +603,7 @@ fn relu_dot(p: &[f32], u: &[f32]) -> f32 {
     (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]) + tail
 }
 
+/// softplus(x) = max(x, 0) + log(1 + exp(−|x|)), stable for any x.
 fn softplus(x: &Tensor) -> Result<Tensor> {
     Ok((x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?)?)
 }
