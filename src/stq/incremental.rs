@@ -134,6 +134,14 @@ pub struct IncrementalStq {
     wide: Vec<bool>,
     wide_ids: Vec<u32>,
     wide_edge: f64,
+    /// This step's added and removed survivors as flags per point: set for the step's
+    /// changes and cleared after them, so a step costs its changes here, not a pass over B_t.
+    is_added: Vec<bool>,
+    is_removed: Vec<bool>,
+    /// The survivors' ids and densities, rebuilt every step in buffers kept from step to
+    /// step: a fresh allocation of B_t's size each step costs its page faults again.
+    survivor_list: Vec<u32>,
+    survivor_density: Vec<f32>,
 }
 
 /// A copy with the same spare capacity as the original (a derived clone would have none), so
@@ -161,6 +169,10 @@ impl Clone for IncrementalStq {
             wide: spare(&self.wide),
             wide_ids: spare(&self.wide_ids),
             wide_edge: self.wide_edge,
+            is_added: spare(&self.is_added),
+            is_removed: spare(&self.is_removed),
+            survivor_list: spare(&self.survivor_list),
+            survivor_density: spare(&self.survivor_density),
         }
     }
 }
@@ -184,6 +196,10 @@ impl IncrementalStq {
             wide: Vec::new(),
             wide_ids: Vec::new(),
             wide_edge: f64::NAN,
+            is_added: Vec::new(),
+            is_removed: Vec::new(),
+            survivor_list: Vec::new(),
+            survivor_density: Vec::new(),
         }
     }
 
@@ -205,12 +221,16 @@ impl IncrementalStq {
         self.density.resize(n, 0.0);
         self.peak.resize(n, false);
         self.wide.resize(n, false);
+        self.is_added.resize(n, false);
+        self.is_removed.resize(n, false);
 
         let (entering, leaving) = self.move_window(&centre);
         let flipped = self.update_occupancy(&entering, &leaving);
         let (added, removed) = self.update_search(&entering, &leaving, &flipped);
         let survivors = self.update_neighbours(&added, &removed);
-        self.sample(&survivors)
+        let result = self.sample(&survivors);
+        self.survivor_list = survivors;
+        result
     }
 
     /// Points that enter and leave the window, ascending.
@@ -325,7 +345,8 @@ impl IncrementalStq {
         self.survivors.sort_cells();
         let n = self.survivors.len();
         let k = if n == 0 { 0 } else { self.params.k.min(n - 1) };
-        let all: Vec<u32> = self.survivor_ids();
+        let mut all = std::mem::take(&mut self.survivor_list);
+        self.survivor_ids(&mut all);
         self.tune_grid(&all, k);
         let edge = self.survivors.cell_edge();
         let requery_all = k != self.k;
@@ -335,6 +356,9 @@ impl IncrementalStq {
         }
         if !requery_all && self.wide_edge != edge {
             self.find_wide(&all);
+        }
+        if !requery_all {
+            self.mark_changes(added, removed, true);
         }
         // The lists are written in place by the tasks below, each the only one to read or
         // write its rows; taken out of `self` so nothing else reaches them meanwhile.
@@ -372,14 +396,7 @@ impl IncrementalStq {
                 })
                 .collect()
         } else {
-            let mut is_added = vec![false; this.xyz.len()];
-            for &i in added {
-                is_added[i as usize] = true;
-            }
-            let mut is_removed = vec![false; this.xyz.len()];
-            for &i in removed {
-                is_removed[i as usize] = true;
-            }
+            let (is_added, is_removed) = (&this.is_added, &this.is_removed);
             let mut newcomers = PointGrid::new(edge);
             newcomers.insert_many(added, &this.xyz);
             newcomers.sort_cells();
@@ -418,13 +435,15 @@ impl IncrementalStq {
                     let near = newcomers.block(*c);
                     let block = grid.block(*c);
                     let mut scratch = Scratch::default();
-                    // The cell's survivors' lists lie scattered over an array of up to a
-                    // gigabyte: ask for all those that will be read (an added survivor's is
-                    // re-queried, not read) before reading the first, so their cache misses
-                    // overlap instead of queueing one by one.
-                    for e in block.own().iter().filter(|e| !is_added[e.index as usize]) {
+                    // The cell's survivors' rows and flags lie scattered over arrays of up to a
+                    // gigabyte: ask for all that will be read or written before the first, so
+                    // their cache misses overlap instead of queueing one by one.
+                    for e in block.own() {
+                        let i = e.index as usize;
+                        prefetch(std::slice::from_ref(&is_added[i]));
+                        prefetch(std::slice::from_ref(&this.wide[i]));
                         // SAFETY: the cell's rows belong to this task.
-                        unsafe { slots.prefetch(e.index as usize) };
+                        unsafe { slots.prefetch(i) };
                     }
                     let mut wrote = false;
                     for e in block.own() {
@@ -447,6 +466,9 @@ impl IncrementalStq {
             rewrites
         };
         drop(slots);
+        if !requery_all {
+            self.mark_changes(added, removed, false);
+        }
         self.neighbours = neighbours;
         self.density = density;
         self.k = k;
@@ -636,16 +658,48 @@ impl IncrementalStq {
         }
     }
 
-    fn survivor_ids(&self) -> Vec<u32> {
-        (0..self.xyz.len()).into_par_iter().with_min_len(4096).filter(|&i| self.searched[i]).map(|i| i as u32).collect()
+    /// Sets (or clears) the flags of this step's added and removed survivors.
+    fn mark_changes(&mut self, added: &[u32], removed: &[u32], on: bool) {
+        for &i in added {
+            self.is_added[i as usize] = on;
+        }
+        for &i in removed {
+            self.is_removed[i as usize] = on;
+        }
+    }
+
+    /// The survivors' ids, ascending, into `out` (its capacity reused). Counted in fixed
+    /// pieces first, so each piece writes straight into its part of `out`: a parallel
+    /// filter's collect would grow and copy pieces of B_t's size instead.
+    fn survivor_ids(&self, out: &mut Vec<u32>) {
+        const PIECE: usize = 1 << 16;
+        let n = self.xyz.len();
+        let range = |p: usize| p * PIECE..((p + 1) * PIECE).min(n);
+        let counts: Vec<usize> =
+            (0..n.div_ceil(PIECE)).into_par_iter().map(|p| range(p).filter(|&i| self.searched[i]).count()).collect();
+        out.clear();
+        out.resize(counts.iter().sum(), 0);
+        let mut parts = Vec::with_capacity(counts.len());
+        let mut rest = out.as_mut_slice();
+        for &c in &counts {
+            let (part, tail) = rest.split_at_mut(c);
+            parts.push(part);
+            rest = tail;
+        }
+        parts.into_par_iter().enumerate().for_each(|(p, part)| {
+            for (slot, i) in part.iter_mut().zip(range(p).filter(|&i| self.searched[i])) {
+                *slot = i as u32;
+            }
+        });
     }
 
     /// Γ ∪ Λ over the current survivors.
-    fn sample(&self, ids: &[u32]) -> StqResult {
+    fn sample(&mut self, ids: &[u32]) -> StqResult {
         if self.occupied_voxels == 0 {
             return StqResult::default();
         }
-        let dens: Vec<f32> = ids.par_iter().with_min_len(4096).map(|&i| self.density[i as usize]).collect();
+        let mut dens = std::mem::take(&mut self.survivor_density);
+        ids.par_iter().with_min_len(4096).map(|&i| self.density[i as usize]).collect_into_vec(&mut dens);
         let threshold = quantile(&dens, self.params.density_quantile);
         let mut out = StqResult { searched: ids.len(), threshold, ..StqResult::default() };
         for (&i, &d) in ids.iter().zip(&dens) {
@@ -657,6 +711,7 @@ impl IncrementalStq {
                 out.peak.push(peak);
             }
         }
+        self.survivor_density = dens;
         out
     }
 }
@@ -673,4 +728,51 @@ fn is_wide(kth: f32, edge: f64) -> bool {
 /// `d2` is far below the margin).
 fn kth_ball_radius(kth: f32) -> f64 {
     (kth as f64).sqrt() * (1.0 + 1e-6) + 1e-9
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    use super::*;
+
+    /// The survivor ids written piece by piece into a reused buffer equal a plain filter,
+    /// across several pieces and a partial last one, whatever the buffer held before.
+    #[test]
+    fn survivor_ids_match_a_filter_across_pieces() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let mut stq = IncrementalStq::new(&StqParams::default());
+        let mut out: Vec<u32> = (0..1000).rev().collect();
+        for n in [0, 1, 65_536, 3 * 65_536 + 17] {
+            stq.xyz = vec![[0.0; 3]; n];
+            stq.searched = (0..n).map(|i| i % 65_536 == 65_535 || rng.random_bool(0.3)).collect();
+            stq.survivor_ids(&mut out);
+            let want: Vec<u32> = (0..n).filter(|&i| stq.searched[i]).map(|i| i as u32).collect();
+            assert_eq!(out, want, "{n} points");
+        }
+    }
+
+    /// The step's change marks are cleared again after it: a stale mark would not change
+    /// results (a marked survivor is re-queried, which is exact) but would cost a re-query.
+    #[test]
+    fn change_marks_are_cleared_after_each_step() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let params = StqParams { radius: 1.0, occupancy_min_points: 2, k: 4, ..StqParams::default() };
+        let mut stq = IncrementalStq::new(&params);
+        for t in 0..6 {
+            let centre = [0.4 * t as f64, 0.0, 0.0];
+            let new: Vec<[f32; 3]> = (0..400)
+                .map(|_| {
+                    [
+                        centre[0] as f32 + rng.random_range(-1.0..1.0),
+                        rng.random_range(-0.5..0.5),
+                        rng.random_range(-0.5..0.5),
+                    ]
+                })
+                .collect();
+            stq.step(&new, centre);
+            assert!(stq.is_added.iter().chain(&stq.is_removed).all(|&m| !m), "step {t}: marks left set");
+        }
+    }
 }
