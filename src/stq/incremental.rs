@@ -673,10 +673,8 @@ impl IncrementalStq {
     /// filter's collect would grow and copy pieces of B_t's size instead.
     fn survivor_ids(&self, out: &mut Vec<u32>) {
         const PIECE: usize = 1 << 16;
-        let n = self.xyz.len();
-        let range = |p: usize| p * PIECE..((p + 1) * PIECE).min(n);
-        let counts: Vec<usize> =
-            (0..n.div_ceil(PIECE)).into_par_iter().map(|p| range(p).filter(|&i| self.searched[i]).count()).collect();
+        let pieces = self.searched.par_chunks(PIECE);
+        let counts: Vec<usize> = pieces.clone().map(|piece| piece.iter().filter(|&&s| s).count()).collect();
         out.clear();
         out.resize(counts.iter().sum(), 0);
         let mut parts = Vec::with_capacity(counts.len());
@@ -686,9 +684,10 @@ impl IncrementalStq {
             parts.push(part);
             rest = tail;
         }
-        parts.into_par_iter().enumerate().for_each(|(p, part)| {
-            for (slot, i) in part.iter_mut().zip(range(p).filter(|&i| self.searched[i])) {
-                *slot = i as u32;
+        parts.into_par_iter().zip(pieces).enumerate().for_each(|(p, (part, piece))| {
+            let ids = piece.iter().enumerate().filter(|(_, &s)| s).map(|(i, _)| (p * PIECE + i) as u32);
+            for (slot, i) in part.iter_mut().zip(ids) {
+                *slot = i;
             }
         });
     }
@@ -745,7 +744,6 @@ mod tests {
         let mut stq = IncrementalStq::new(&StqParams::default());
         let mut out: Vec<u32> = (0..1000).rev().collect();
         for n in [0, 1, 65_536, 3 * 65_536 + 17] {
-            stq.xyz = vec![[0.0; 3]; n];
             stq.searched = (0..n).map(|i| i % 65_536 == 65_535 || rng.random_bool(0.3)).collect();
             stq.survivor_ids(&mut out);
             let want: Vec<u32> = (0..n).filter(|&i| stq.searched[i]).map(|i| i as u32).collect();
