@@ -14,7 +14,7 @@
 
 use rayon::prelude::*;
 
-use super::d2;
+use super::{d2, floor_i32};
 use super::{CellMap, CellSet};
 
 pub type Cell = [i32; 3];
@@ -49,13 +49,13 @@ impl PointGrid {
     }
 
     pub fn cell_of(&self, p: &[f32; 3]) -> Cell {
-        p.map(|v| (v as f64 / self.cell).floor() as i32)
+        p.map(|v| floor_i32(v as f64 / self.cell))
     }
 
     /// The range of cells a closed ball of `radius` around `p` can touch, inclusive.
     pub fn cells_of_ball(&self, p: &[f32; 3], radius: f64) -> (Cell, Cell) {
-        let lo = [0, 1, 2].map(|a| ((p[a] as f64 - radius) / self.cell).floor() as i32);
-        let hi = [0, 1, 2].map(|a| ((p[a] as f64 + radius) / self.cell).floor() as i32);
+        let lo = [0, 1, 2].map(|a| floor_i32((p[a] as f64 - radius) / self.cell));
+        let hi = [0, 1, 2].map(|a| floor_i32((p[a] as f64 + radius) / self.cell));
         (lo, hi)
     }
 
@@ -404,8 +404,37 @@ fn beyond_along_x(dx: f64, bound: f32) -> bool {
 /// The points of a cell's list (as [`PointGrid::block`] and [`PointGrid::any_in_box`] hand
 /// them out, sorted by x) with x in `lo..=hi`.
 pub fn x_slab(list: &[Entry], lo: f64, hi: f64) -> &[Entry] {
-    let list = &list[list.partition_point(|q| (q.p[0] as f64) < lo)..];
-    &list[..list.partition_point(|q| (q.p[0] as f64) <= hi)]
+    // f32 bounds no tighter than `lo` and `hi`: the searches compare in f32 and lose nothing
+    // in the range (they may keep a point an ulp outside it, which the caller's test rejects).
+    let lo = match lo as f32 {
+        v if v as f64 > lo => v.next_down(),
+        v => v,
+    };
+    let hi = match hi as f32 {
+        v if (v as f64) < hi => v.next_up(),
+        v => v,
+    };
+    let list = &list[list.partition_point(|q| q.p[0] < lo)..];
+    &list[..list.partition_point(|q| q.p[0] <= hi)]
+}
+
+/// A neighbour (d², index) as one integer whose order is the canonical one, `total_cmp` on
+/// d² then the index: comparisons and sorts of lists become integer ones, without branches
+/// on the tie.
+#[inline(always)]
+pub fn order_key(d2: f32, index: u32) -> u64 {
+    // `total_cmp`'s own map of the bits to a signed integer, then shifted to unsigned.
+    let b = d2.to_bits() as i32;
+    let t = b ^ (((b >> 31) as u32) >> 1) as i32;
+    (((t as u32) ^ 0x8000_0000) as u64) << 32 | index as u64
+}
+
+/// The (d², index) of an [`order_key`], bit for bit.
+#[inline(always)]
+pub fn from_order_key(key: u64) -> (f32, u32) {
+    let t = ((key >> 32) as u32 ^ 0x8000_0000) as i32;
+    let b = t ^ (((t >> 31) as u32) >> 1) as i32;
+    (f32::from_bits(b as u32), key as u32)
 }
 
 /// Cells up to this long are scanned whole by [`offer_sorted`].
@@ -524,6 +553,54 @@ mod tests {
                     assert!(settled > points.len() / 2, "edge {edge}, k {k}: {settled} settled by the block");
                 }
             }
+        }
+    }
+
+    /// The integer keys sort as `total_cmp` then the index does, over finite, infinite, zero
+    /// and NaN d² of both signs, and give the pair back bit for bit.
+    #[test]
+    fn order_keys_sort_as_the_canonical_order() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let special = [0.0f32, -0.0, 1.0, -1.0, f32::MIN_POSITIVE, 1e-45, f32::MAX, f32::INFINITY, f32::NEG_INFINITY];
+        let mut pairs: Vec<(f32, u32)> = Vec::new();
+        for &d in &special {
+            for idx in [0, 1, 7, u32::MAX] {
+                pairs.push((d, idx));
+            }
+        }
+        pairs.push((f32::NAN, 3));
+        pairs.push((-f32::NAN, 3));
+        for _ in 0..2000 {
+            let d = f32::from_bits(rng.random::<u32>());
+            pairs.push((d, rng.random_range(0..4)));
+            pairs.push((rng.random_range(0.0f32..1e-3), rng.random_range(0..4)));
+        }
+        for &(d, i) in &pairs {
+            let back = from_order_key(order_key(d, i));
+            assert_eq!((back.0.to_bits(), back.1), (d.to_bits(), i), "{d} {i}");
+        }
+        for (a, b) in pairs.iter().zip(pairs.iter().skip(1).chain(pairs.iter().rev())) {
+            let want = a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
+            assert_eq!(order_key(a.0, a.1).cmp(&order_key(b.0, b.1)), want, "{a:?} {b:?}");
+        }
+    }
+
+    /// The f32 slab holds every point whose x (as f64) lies in the f64 range, at ranges
+    /// whose ends fall between, on and next to the f32 coordinates.
+    #[test]
+    fn x_slab_keeps_the_whole_range() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let mut list: Vec<Entry> =
+            (0..400).map(|i| Entry { index: i, p: [rng.random_range(-1.0f32..1.0), 0.0, 0.0] }).collect();
+        list.sort_by(|a, b| a.p[0].total_cmp(&b.p[0]));
+        for _ in 0..2000 {
+            let a = list[rng.random_range(0..list.len())].p[0] as f64;
+            let lo = a + rng.random_range(-1e-7..1e-7) * [0.0, 1.0][rng.random_range(0..2)];
+            let hi = lo + rng.random_range(0.0..0.3);
+            let slab = x_slab(&list, lo, hi);
+            let want = list.iter().filter(|q| (q.p[0] as f64) >= lo && (q.p[0] as f64) <= hi).count();
+            let got = slab.iter().filter(|q| (q.p[0] as f64) >= lo && (q.p[0] as f64) <= hi).count();
+            assert_eq!(got, want, "range {lo}..={hi}");
         }
     }
 

@@ -25,7 +25,7 @@
 
 use rayon::prelude::*;
 
-use super::grid::{cells_around, prefetch, x_slab, Block, Cell, Entry, PointGrid};
+use super::grid::{cells_around, from_order_key, order_key, prefetch, x_slab, Block, Cell, Entry, PointGrid};
 use super::{density_of, eq4_neighbourhood, near_occupied, quantile, voxel_key, within_radius, StqParams, StqResult};
 use super::{CellMap, CellSet};
 
@@ -34,10 +34,8 @@ type Voxel = (i32, i32, i32);
 /// Per-task buffers of the neighbour update, reused from survivor to survivor.
 #[derive(Default)]
 struct Scratch {
-    /// The survivor's list at the last step.
-    kept: Vec<(f32, u32)>,
-    /// Newcomers within its K-th distance.
-    fresh: Vec<(f32, u32)>,
+    /// Newcomers within the survivor's K-th distance, as [`order_key`]s.
+    fresh: Vec<u64>,
     merged: Vec<(f32, u32)>,
     /// (survivor, now wide) for each wide flag that changes.
     flips: Vec<(u32, bool)>,
@@ -407,19 +405,25 @@ impl IncrementalStq {
             // B_t's arrival-ordered array is not read. Returns whether the row was rewritten.
             let update = |e: &Entry, blocks: Option<(&Block, &Block)>, scratch: &mut Scratch| -> bool {
                 let i = e.index as usize;
-                if !is_added[i] {
-                    scratch.kept.clear();
-                    // SAFETY: row `i` belongs to the calling task alone.
-                    scratch.kept.extend_from_slice(unsafe { slots.read(i, old) });
-                }
-                if is_added[i] || (!removed.is_empty() && scratch.kept.iter().any(|&(_, j)| is_removed[j as usize])) {
+                // SAFETY (both reads): row `i` belongs to the calling task alone, and each
+                // slice is dropped before the row is written.
+                let requery = is_added[i]
+                    || (!removed.is_empty()
+                        && unsafe { slots.read(i, old) }.iter().any(|&(_, j)| is_removed[j as usize]));
+                if requery {
                     let nb = match blocks {
                         Some((_, block)) => query(block, e),
                         None => grid.nearest(&this.xyz, e.index, k),
                     };
                     write(e.index, &nb, &mut scratch.flips);
                     true
-                } else if this.merge_newcomers(e, &newcomers, blocks.map(|b| b.0), scratch) {
+                } else if this.merge_newcomers(
+                    e,
+                    unsafe { slots.read(i, old) },
+                    &newcomers,
+                    blocks.map(|b| b.0),
+                    scratch,
+                ) {
                     write(e.index, &scratch.merged, &mut scratch.flips);
                     true
                 } else {
@@ -568,19 +572,27 @@ impl IncrementalStq {
         self.wide_edge = edge;
     }
 
-    /// Merges this step's newcomers into survivor `e`'s list `scratch.kept` (its K nearest at
-    /// the last step) into `scratch.merged`; false when no newcomer is within its K-th
-    /// distance, so the list stands (a newcomer that enters the list has d² at most the old
-    /// K-th, so it lies in that closed ball). `near`, the newcomers around the survivor's
-    /// cell, saves the grid lookups when the ball stays within it.
-    fn merge_newcomers(&self, e: &Entry, newcomers: &PointGrid, near: Option<&Block>, scratch: &mut Scratch) -> bool {
+    /// Merges this step's newcomers into survivor `e`'s list `kept` (its K nearest at the last
+    /// step) into `scratch.merged`; false when no newcomer is within its K-th distance, so the
+    /// list stands (a newcomer that enters the list has d² at most the old K-th, so it lies in
+    /// that closed ball). `near`, the newcomers around the survivor's cell, saves the grid
+    /// lookups when the ball stays within it.
+    fn merge_newcomers(
+        &self,
+        e: &Entry,
+        kept: &[(f32, u32)],
+        newcomers: &PointGrid,
+        near: Option<&Block>,
+        scratch: &mut Scratch,
+    ) -> bool {
         let k = self.k;
         if k == 0 {
             return false;
         }
         let p = &e.p;
-        let Scratch { kept, fresh, merged, .. } = scratch;
+        let Scratch { fresh, merged, .. } = scratch;
         let (kth, last) = kept[k - 1];
+        let bound = order_key(kth, last);
         let radius = kth_ball_radius(kth);
         let (lo, hi) = newcomers.cells_of_ball(p, radius);
         fresh.clear();
@@ -588,9 +600,9 @@ impl IncrementalStq {
         let (x_lo, x_hi) = (p[0] as f64 - radius, p[0] as f64 + radius);
         let mut offer = |list: &[Entry]| {
             for q in x_slab(list, x_lo, x_hi) {
-                let e = (super::d2(p, &q.p), q.index);
-                if e.0.total_cmp(&kth).then(e.1.cmp(&last)).is_lt() {
-                    fresh.push(e);
+                let key = order_key(super::d2(p, &q.p), q.index);
+                if key < bound {
+                    fresh.push(key);
                 }
             }
             false
@@ -606,20 +618,21 @@ impl IncrementalStq {
         if fresh.is_empty() {
             return false;
         }
-        // Both lists ascending by (d², index): merge them, keeping the first k.
-        fresh.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        // Both lists ascending by (d², index): merge them, keeping the first k. Without
+        // branches on which list gives the next entry (a coin toss to the predictor): `fresh`
+        // ends in a sentinel that is never taken (no key is above it), and `kept` has k
+        // entries, so neither index runs out before k are taken.
+        fresh.sort_unstable();
+        fresh.push(u64::MAX);
+        debug_assert_eq!(kept.len(), k);
         merged.clear();
         let (mut a, mut b) = (0, 0);
-        while merged.len() < k {
-            let take_fresh = b < fresh.len()
-                && (a == kept.len() || fresh[b].0.total_cmp(&kept[a].0).then(fresh[b].1.cmp(&kept[a].1)).is_lt());
-            if take_fresh {
-                merged.push(fresh[b]);
-                b += 1;
-            } else {
-                merged.push(kept[a]);
-                a += 1;
-            }
+        for _ in 0..k {
+            let (old, new) = (kept[a], fresh[b]);
+            let take_new = new < order_key(old.0, old.1);
+            merged.push(if take_new { from_order_key(new) } else { old });
+            b += take_new as usize;
+            a += !take_new as usize;
         }
         true
     }

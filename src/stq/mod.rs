@@ -72,7 +72,18 @@ pub struct StqResult {
 
 /// The occupancy voxel of a point.
 pub fn voxel_key(p: &[f32; 3], size: f64) -> (i32, i32, i32) {
-    ((p[0] as f64 / size).floor() as i32, (p[1] as f64 / size).floor() as i32, (p[2] as f64 / size).floor() as i32)
+    (floor_i32(p[0] as f64 / size), floor_i32(p[1] as f64 / size), floor_i32(p[2] as f64 / size))
+}
+
+/// `v.floor() as i32` (saturating, NaN to 0), without the libm call that `floor` is on the
+/// x86-64 baseline (SSE4.1's rounding instruction is not in it): grid and voxel keys take
+/// several per point, per query and per merge.
+#[inline(always)]
+pub fn floor_i32(v: f64) -> i32 {
+    // Clamped so the i64 arithmetic cannot overflow; NaN passes through and truncates to 0.
+    let v = v.clamp(-4.0e9, 4.0e9);
+    let t = v as i64;
+    (t - ((t as f64) > v) as i64).clamp(i32::MIN as i64, i32::MAX as i64) as i32
 }
 
 fn voxel_centre(key: (i32, i32, i32), s: f64) -> [f32; 3] {
@@ -306,6 +317,27 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
 
     use super::*;
+
+    /// `floor_i32` is `floor() as i32` on integers, halves and their neighbours, the i32
+    /// range's ends, huge values, infinities, NaN and random values of every magnitude.
+    #[test]
+    fn floor_i32_matches_floor() {
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let mut values = vec![0.0, -0.0, f64::INFINITY, f64::NEG_INFINITY, f64::NAN, 1e300, -1e300, 4.0e9, -4.0e9];
+        for base in [0.0, 0.5, 1.0, 2.0, 3.5, 1e6, 2147483647.0, 2147483648.0, 2147483646.5, 4294967296.0] {
+            for sign in [1.0, -1.0] {
+                let b: f64 = sign * base;
+                values.extend([b, b.next_up(), b.next_down()]);
+            }
+        }
+        for _ in 0..10_000 {
+            values.push(f64::from_bits(rng.random::<u64>()));
+            values.push(rng.random_range(-1e4..1e4));
+        }
+        for v in values {
+            assert_eq!(floor_i32(v), v.floor() as i32, "{v:e}");
+        }
+    }
 
     /// The histogram path against one select over everything, on values with many exact
     /// ties, infinities, negative values and NaN, above and below the size that takes it.
