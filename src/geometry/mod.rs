@@ -15,6 +15,27 @@ use nalgebra::{Matrix3, Matrix4, Point3, Rotation3, Vector3};
 /// y down, z forward). It is its own inverse.
 pub const HABITAT_CAMERA_TO_OPENCV: [f64; 3] = [1.0, -1.0, -1.0];
 
+/// The largest f32 at most x: a bound rounded outwards, so f32 tests against it keep every
+/// value the f64 bound keeps.
+pub fn f32_down(x: f64) -> f32 {
+    let y = x as f32;
+    if y as f64 > x {
+        y.next_down()
+    } else {
+        y
+    }
+}
+
+/// The smallest f32 at least x.
+pub fn f32_up(x: f64) -> f32 {
+    let y = x as f32;
+    if (y as f64) < x {
+        y.next_up()
+    } else {
+        y
+    }
+}
+
 /// Pinhole intrinsics in pixels.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Intrinsics {

@@ -16,6 +16,7 @@ use rayon::prelude::*;
 
 use super::{d2, floor_i32};
 use super::{CellMap, CellSet};
+use crate::geometry::{f32_down, f32_up};
 
 pub type Cell = [i32; 3];
 
@@ -406,14 +407,7 @@ fn beyond_along_x(dx: f64, bound: f32) -> bool {
 pub fn x_slab(list: &[Entry], lo: f64, hi: f64) -> &[Entry] {
     // f32 bounds no tighter than `lo` and `hi`: the searches compare in f32 and lose nothing
     // in the range (they may keep a point an ulp outside it, which the caller's test rejects).
-    let lo = match lo as f32 {
-        v if v as f64 > lo => v.next_down(),
-        v => v,
-    };
-    let hi = match hi as f32 {
-        v if (v as f64) < hi => v.next_up(),
-        v => v,
-    };
+    let (lo, hi) = (f32_down(lo), f32_up(hi));
     let list = &list[list.partition_point(|q| q.p[0] < lo)..];
     &list[..list.partition_point(|q| q.p[0] <= hi)]
 }

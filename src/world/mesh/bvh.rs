@@ -181,26 +181,6 @@ const EMPTY_NODE4: Node4 = Node4 {
     link: [0; 4],
 };
 
-/// The largest f32 at most x.
-fn f32_down(x: f64) -> f32 {
-    let y = x as f32;
-    if y as f64 > x {
-        y.next_down()
-    } else {
-        y
-    }
-}
-
-/// The smallest f32 at least x.
-fn f32_up(x: f64) -> f32 {
-    let y = x as f32;
-    if (y as f64) < x {
-        y.next_up()
-    } else {
-        y
-    }
-}
-
 #[derive(Debug, Clone, Default)]
 pub(crate) struct Bvh {
     nodes: Vec<Node4>,
@@ -252,6 +232,7 @@ fn grow(lo: &mut [f64; 3], hi: &mut [f64; 3], blo: &[f64; 3], bhi: &[f64; 3]) {
     }
 }
 
+use crate::geometry::{f32_down, f32_up};
 use std::mem::MaybeUninit;
 
 const EMPTY_LO: [f64; 3] = [f64::INFINITY; 3];
