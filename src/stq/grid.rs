@@ -27,7 +27,6 @@ pub struct Entry {
     pub p: [f32; 3],
 }
 
-#[derive(Clone)]
 pub struct PointGrid {
     cell: f64,
     /// Each cell's points ascending by x, except in the cells listed in `unsorted`.
@@ -35,6 +34,31 @@ pub struct PointGrid {
     /// Cells appended to since the last [`PointGrid::sort_cells`].
     unsorted: CellSet<Cell>,
     len: usize,
+}
+
+/// A copy whose cells keep the original's spare capacity (a derived clone gives each cell's
+/// list none): inserting into the copy then reallocates what inserting into the original
+/// would, so a step run on a copy of the sampler costs what it would on the original.
+impl Clone for PointGrid {
+    fn clone(&self) -> Self {
+        PointGrid {
+            cell: self.cell,
+            cells: clone_with_spare(&self.cells),
+            unsorted: self.unsorted.clone(),
+            len: self.len,
+        }
+    }
+}
+
+/// A copy of a map of lists in which each list keeps its spare capacity.
+pub(crate) fn clone_with_spare<K: Clone + Eq + std::hash::Hash, T: Clone>(
+    map: &CellMap<K, Vec<T>>,
+) -> CellMap<K, Vec<T>> {
+    let mut copy = map.clone();
+    for (key, list) in copy.iter_mut() {
+        list.reserve_exact(map[key].capacity() - list.len());
+    }
+    copy
 }
 
 impl PointGrid {
@@ -333,21 +357,55 @@ impl<'a> Block<'a> {
         (0..3).all(|a| lo[a] >= self.centre[a] - 1 && hi[a] <= self.centre[a] + 1)
     }
 
-    /// Calls `f` with the points of each non-empty cell of a box that [`Self::covers`] accepts.
-    pub fn each_in_box(&self, lo: Cell, hi: Cell, mut f: impl FnMut(&[Entry])) {
+    /// Calls `f` with each point of the x slab `x_lo..=x_hi` (as [`x_slab`] cuts it) of each
+    /// cell of a box that [`Self::covers`] accepts. Where each slab starts is found by a walk
+    /// from where the last call's started in the same cell, kept in `cursors`: a cell's own
+    /// points, visited in their x order, ask for slabs that start a step or two apart, and the
+    /// walk replaces two binary searches a cell (a coin toss each step to the branch
+    /// predictor) with a few predictable steps.
+    pub fn each_in_slab(
+        &self,
+        lo: Cell,
+        hi: Cell,
+        x_lo: f64,
+        x_hi: f64,
+        cursors: &mut SlabCursors,
+        mut f: impl FnMut(&Entry),
+    ) {
+        let (x_lo, x_hi) = (f32_down(x_lo), f32_up(x_hi));
         let c = self.centre;
         for x in lo[0]..=hi[0] {
             for y in lo[1]..=hi[1] {
                 for z in lo[2]..=hi[2] {
                     let slot = ((x - c[0] + 1) * 9 + (y - c[1] + 1) * 3 + (z - c[2] + 1)) as usize;
                     let list = self.cells[slot];
-                    if !list.is_empty() {
-                        f(list);
+                    // The first point at or past x_lo: `x_slab`'s start, walked to.
+                    let mut at = (cursors.at[slot] as usize).min(list.len());
+                    while at > 0 && list[at - 1].p[0] >= x_lo {
+                        at -= 1;
+                    }
+                    while at < list.len() && list[at].p[0] < x_lo {
+                        at += 1;
+                    }
+                    cursors.at[slot] = at as u32;
+                    for q in &list[at..] {
+                        if q.p[0] > x_hi {
+                            break;
+                        }
+                        f(q);
                     }
                 }
             }
         }
     }
+}
+
+/// Where the last x slab started in each cell of a [`Block`] ([`Block::each_in_slab`]); a
+/// fresh set for each block. Any start is valid (the walk finds the slab from anywhere), so a
+/// stale set costs steps, never points.
+#[derive(Default)]
+pub struct SlabCursors {
+    at: [u32; 27],
 }
 
 /// The cells at or next to any of `cells` (the 27 around each), ascending, each once.
@@ -595,6 +653,76 @@ mod tests {
             let want = list.iter().filter(|q| (q.p[0] as f64) >= lo && (q.p[0] as f64) <= hi).count();
             let got = slab.iter().filter(|q| (q.p[0] as f64) >= lo && (q.p[0] as f64) <= hi).count();
             assert_eq!(got, want, "range {lo}..={hi}");
+        }
+    }
+
+    /// The walked slabs of a block are `x_slab`'s, cell by cell, whatever order the queries
+    /// come in (ascending x as a cell's points ask, descending, random) and however the cursors
+    /// were left: cells with many equal x, one point, and none; boxes of one to all 27 cells.
+    #[test]
+    fn walked_slabs_are_the_binary_searched_ones() {
+        let mut rng = ChaCha8Rng::seed_from_u64(21);
+        let mut grid = PointGrid::new(0.1);
+        let mut index = 0;
+        for x in 0..3 {
+            for y in 0..3 {
+                for z in 0..3 {
+                    // Cell (x, y, z) holds 0, 1 or up to 300 points, x on a coarse lattice.
+                    let n = [0, 1, rng.random_range(2..300)][(x + y + z) % 3];
+                    for _ in 0..n {
+                        let at = |c: i32, r: f32| (c as f32 + r) * 0.1;
+                        let p = [at(x as i32, rng.random_range(0..20) as f32 / 20.0), at(y as i32, 0.5), at(z as i32, 0.5)];
+                        grid.insert(index, &p);
+                        index += 1;
+                    }
+                }
+            }
+        }
+        grid.sort_cells();
+        let block = grid.block([1, 1, 1]);
+        let mut cursors = SlabCursors::default();
+        for order in 0..3 {
+            let mut centres: Vec<f64> = (0..500).map(|_| rng.random_range(-0.05..0.35)).collect();
+            match order {
+                0 => centres.sort_by(f64::total_cmp),
+                1 => centres.sort_by(|a, b| b.total_cmp(a)),
+                _ => {}
+            }
+            for c in centres {
+                let r = rng.random_range(0.0..0.12);
+                let lo = [0, 1, 2].map(|_| rng.random_range(0..3));
+                let hi = lo.map(|l| rng.random_range(l..3));
+                let mut got: Vec<u32> = Vec::new();
+                block.each_in_slab(lo, hi, c - r, c + r, &mut cursors, |q| got.push(q.index));
+                let mut want: Vec<u32> = Vec::new();
+                for x in lo[0]..=hi[0] {
+                    for y in lo[1]..=hi[1] {
+                        for z in lo[2]..=hi[2] {
+                            want.extend(x_slab(grid.points_of_cell(&[x, y, z]), c - r, c + r).iter().map(|q| q.index));
+                        }
+                    }
+                }
+                assert_eq!(got, want, "order {order}, slab {}..={}, box {lo:?}..={hi:?}", c - r, c + r);
+            }
+        }
+    }
+
+    /// A copy keeps every cell's spare capacity, and the same points in the same order.
+    #[test]
+    fn a_copy_keeps_each_cells_spare_capacity() {
+        let mut grid = PointGrid::new(0.1);
+        for i in 0..1000u32 {
+            grid.insert(i, &[(i % 37) as f32 * 0.013, (i % 11) as f32 * 0.03, 0.0]);
+        }
+        grid.sort_cells();
+        assert!(grid.cells.values().any(|l| l.capacity() > l.len()), "some cell has spare capacity to keep");
+        let copy = grid.clone();
+        assert_eq!(copy.len(), grid.len());
+        for (cell, list) in &grid.cells {
+            let other = &copy.cells[cell];
+            assert_eq!(other.capacity(), list.capacity(), "cell {cell:?}");
+            assert!(other.iter().zip(list).all(|(a, b)| a.index == b.index && a.p == b.p));
+            assert_eq!(other.len(), list.len());
         }
     }
 

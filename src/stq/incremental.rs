@@ -25,7 +25,10 @@
 
 use rayon::prelude::*;
 
-use super::grid::{cells_around, from_order_key, order_key, prefetch, x_slab, Block, Cell, Entry, PointGrid};
+use super::grid::{
+    cells_around, clone_with_spare, from_order_key, order_key, prefetch, x_slab, Block, Cell, Entry, PointGrid,
+    SlabCursors,
+};
 use super::{density_of, eq4_neighbourhood, near_occupied, quantile, voxel_key, within_radius, StqParams, StqResult};
 use super::{CellMap, CellSet};
 
@@ -37,6 +40,8 @@ struct Scratch {
     /// Newcomers within the survivor's K-th distance, as [`order_key`]s.
     fresh: Vec<u64>,
     merged: Vec<(f32, u32)>,
+    /// Where the newcomers' x slabs started in the cell's block, for the next survivor.
+    cursors: SlabCursors,
     /// (survivor, now wide) for each wide flag that changes.
     flips: Vec<(u32, bool)>,
 }
@@ -156,7 +161,7 @@ impl Clone for IncrementalStq {
             params: self.params.clone(),
             xyz: spare(&self.xyz),
             in_window: spare(&self.in_window),
-            occupancy: self.occupancy.clone(),
+            occupancy: clone_with_spare(&self.occupancy),
             occupied_voxels: self.occupied_voxels,
             searched: spare(&self.searched),
             survivors: self.survivors.clone(),
@@ -399,7 +404,7 @@ impl IncrementalStq {
             newcomers.insert_many(added, &this.xyz);
             newcomers.sort_cells();
             let old = this.k;
-            let (cells, wide) = this.candidates(added, removed);
+            let (cells, wide) = this.candidates(&newcomers, removed);
             // Survivor `e`'s list if it changes: re-queried when it is new or lost a
             // neighbour, the newcomers merged in otherwise. `e` carries the position, so
             // B_t's arrival-ordered array is not read. Returns whether the row was rewritten.
@@ -531,21 +536,21 @@ impl IncrementalStq {
         ids
     }
 
-    /// The survivors whose K nearest this step's added and removed survivors can change:
+    /// The survivors whose K nearest this step's added (`newcomers`, a grid of the survivor
+    /// grid's edge) and removed survivors can change:
     /// those in a survivor-grid cell at or next to a cell that holds an added or removed
     /// point, and those whose K-th ball reaches further than one cell edge. Any other
     /// survivor's ball lies within its cell and the 26 around it, where nothing changed, so
     /// skipping it is exact; on a long episode most of B_t is skipped this way instead of
     /// being looked at point by point. Returned as the touched cells that hold survivors
     /// (ascending), and the wide survivors outside them. The cell sets are sorted vectors built in parallel, not hash sets.
-    fn candidates(&self, added: &[u32], removed: &[u32]) -> (Vec<Cell>, Vec<u32>) {
+    fn candidates(&self, newcomers: &PointGrid, removed: &[u32]) -> (Vec<Cell>, Vec<u32>) {
         let grid = &self.survivors;
-        let changed: Vec<Cell> = added
-            .par_iter()
-            .chain(removed.par_iter())
-            .with_min_len(4096)
-            .map(|&i| grid.cell_of(&self.xyz[i as usize]))
-            .collect();
+        debug_assert_eq!(newcomers.cell_edge(), grid.cell_edge());
+        // The newcomers' cells are the grid's keys already, each once: only the removed
+        // points need their cells found.
+        let mut changed: Vec<Cell> = newcomers.cells().copied().collect();
+        changed.par_extend(removed.par_iter().with_min_len(4096).map(|&i| grid.cell_of(&self.xyz[i as usize])));
         let touched = cells_around(changed);
         let cells: Vec<Cell> =
             touched.par_iter().with_min_len(1024).filter(|c| !grid.points_of_cell(c).is_empty()).copied().collect();
@@ -590,7 +595,7 @@ impl IncrementalStq {
             return false;
         }
         let p = &e.p;
-        let Scratch { fresh, merged, .. } = scratch;
+        let Scratch { fresh, merged, cursors, .. } = scratch;
         let (kth, last) = kept[k - 1];
         let bound = order_key(kth, last);
         let radius = kth_ball_radius(kth);
@@ -598,21 +603,19 @@ impl IncrementalStq {
         fresh.clear();
         // The newcomers' cells are sorted by x: only the slab |Δx| ≤ radius can be in the ball.
         let (x_lo, x_hi) = (p[0] as f64 - radius, p[0] as f64 + radius);
-        let mut offer = |list: &[Entry]| {
-            for q in x_slab(list, x_lo, x_hi) {
-                let key = order_key(super::d2(p, &q.p), q.index);
-                if key < bound {
-                    fresh.push(key);
-                }
+        let mut offer = |q: &Entry| {
+            let key = order_key(super::d2(p, &q.p), q.index);
+            if key < bound {
+                fresh.push(key);
             }
-            false
         };
         match near.filter(|n| n.covers(lo, hi)) {
-            Some(near) => near.each_in_box(lo, hi, |list| {
-                offer(list);
-            }),
+            Some(near) => near.each_in_slab(lo, hi, x_lo, x_hi, cursors, offer),
             None => {
-                newcomers.any_in_box(lo, hi, offer);
+                newcomers.any_in_box(lo, hi, |list| {
+                    x_slab(list, x_lo, x_hi).iter().for_each(&mut offer);
+                    false
+                });
             }
         }
         if fresh.is_empty() {

@@ -145,8 +145,37 @@ pub fn density_of(neighbours: &[(f32, u32)]) -> f32 {
     if neighbours.is_empty() {
         return f32::INFINITY;
     }
-    let sum: f64 = neighbours.iter().map(|&(q, _)| (q as f64).sqrt()).sum();
+    // The roots two at a time (SSE2's `sqrtpd`; each lane rounds as one `sqrtsd` does: the
+    // root is correctly rounded either way), summed in list order as one at a time would be.
+    // Every rewritten list takes K roots: for K = 16, about 60 ns a list one at a time and
+    // 35 ns two at a time on the benchmark machine (a loop over 1,000 lists).
+    let mut sum = 0.0f64;
+    let mut pairs = neighbours.chunks_exact(2);
+    for pair in &mut pairs {
+        let roots = sqrt_pair(pair[0].0 as f64, pair[1].0 as f64);
+        sum += roots[0];
+        sum += roots[1];
+    }
+    if let [(q, _)] = pairs.remainder() {
+        sum += (*q as f64).sqrt();
+    }
     (1.0 / sum) as f32
+}
+
+/// The correctly rounded square roots of `a` and `b`, in one instruction where there is one
+/// (LLVM leaves the pair as two `sqrtsd`).
+#[inline(always)]
+fn sqrt_pair(a: f64, b: f64) -> [f64; 2] {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_set_pd, _mm_sqrt_pd, _mm_storeu_pd};
+        let mut out = [0f64; 2];
+        // SAFETY: SSE2 is part of the x86-64 baseline; `out` holds the two lanes stored.
+        unsafe { _mm_storeu_pd(out.as_mut_ptr(), _mm_sqrt_pd(_mm_set_pd(b, a))) };
+        out
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    [a.sqrt(), b.sqrt()]
 }
 
 /// Density over the K nearest neighbours of each point (itself excluded), and the neighbour
@@ -336,6 +365,29 @@ mod tests {
         }
         for v in values {
             assert_eq!(floor_i32(v), v.floor() as i32, "{v:e}");
+        }
+    }
+
+    /// The paired roots give the bits of one root at a time summed in order, for lists of
+    /// every length from 0 to 33 (odd and even) of d² spread over many magnitudes, with zeros.
+    #[test]
+    fn density_of_matches_one_root_at_a_time() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        for len in 0..34 {
+            for _ in 0..200 {
+                let nb: Vec<(f32, u32)> = (0..len)
+                    .map(|j| {
+                        let d2 = if rng.random_bool(0.05) { 0.0 } else { 10f32.powf(rng.random_range(-9.0..3.0)) };
+                        (d2, j)
+                    })
+                    .collect();
+                let mut sum = 0.0f64;
+                for &(q, _) in &nb {
+                    sum += (q as f64).sqrt();
+                }
+                let want = if nb.is_empty() { f32::INFINITY } else { (1.0 / sum) as f32 };
+                assert_eq!(density_of(&nb).to_bits(), want.to_bits(), "{nb:?}");
+            }
         }
     }
 
