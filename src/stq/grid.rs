@@ -56,7 +56,10 @@ pub(crate) fn clone_with_spare<K: Clone + Eq + std::hash::Hash, T: Clone>(
 ) -> CellMap<K, Vec<T>> {
     let mut copy = map.clone();
     for (key, list) in copy.iter_mut() {
-        list.reserve_exact(map[key].capacity() - list.len());
+        let original = &map[key];
+        let mut spare = Vec::with_capacity(original.capacity());
+        spare.extend_from_slice(original);
+        *list = spare;
     }
     copy
 }
@@ -361,8 +364,8 @@ impl<'a> Block<'a> {
     /// cell of a box that [`Self::covers`] accepts. Where each slab starts is found by a walk
     /// from where the last call's started in the same cell, kept in `cursors`: a cell's own
     /// points, visited in their x order, ask for slabs that start a step or two apart, and the
-    /// walk replaces two binary searches a cell (a coin toss each step to the branch
-    /// predictor) with a few predictable steps.
+    /// walk replaces two binary searches a cell (each a chain of dependent loads) with a few
+    /// steps.
     pub fn each_in_slab(
         &self,
         lo: Cell,
@@ -381,7 +384,9 @@ impl<'a> Block<'a> {
                     let list = self.cells[slot];
                     // The first point at or past x_lo: `x_slab`'s start, walked to.
                     let mut at = (cursors.at[slot] as usize).min(list.len());
-                    while at > 0 && list[at - 1].p[0] >= x_lo {
+                    // The tests are the negations of `x_slab`'s, so a NaN bound or coordinate
+                    // falls where it does there.
+                    while at > 0 && !(list[at - 1].p[0] < x_lo) {
                         at -= 1;
                     }
                     while at < list.len() && list[at].p[0] < x_lo {
@@ -389,7 +394,7 @@ impl<'a> Block<'a> {
                     }
                     cursors.at[slot] = at as u32;
                     for q in &list[at..] {
-                        if q.p[0] > x_hi {
+                        if !(q.p[0] <= x_hi) {
                             break;
                         }
                         f(q);
@@ -658,7 +663,8 @@ mod tests {
 
     /// The walked slabs of a block are `x_slab`'s, cell by cell, whatever order the queries
     /// come in (ascending x as a cell's points ask, descending, random) and however the cursors
-    /// were left: cells with many equal x, one point, and none; boxes of one to all 27 cells.
+    /// were left: cells with many equal x, one point, and none; boxes of one to all 27 cells;
+    /// NaN bounds now and then.
     #[test]
     fn walked_slabs_are_the_binary_searched_ones() {
         let mut rng = ChaCha8Rng::seed_from_u64(21);
@@ -671,7 +677,8 @@ mod tests {
                     let n = [0, 1, rng.random_range(2..300)][(x + y + z) % 3];
                     for _ in 0..n {
                         let at = |c: i32, r: f32| (c as f32 + r) * 0.1;
-                        let p = [at(x as i32, rng.random_range(0..20) as f32 / 20.0), at(y as i32, 0.5), at(z as i32, 0.5)];
+                        let p =
+                            [at(x as i32, rng.random_range(0..20) as f32 / 20.0), at(y as i32, 0.5), at(z as i32, 0.5)];
                         grid.insert(index, &p);
                         index += 1;
                     }
@@ -692,17 +699,23 @@ mod tests {
                 let r = rng.random_range(0.0..0.12);
                 let lo = [0, 1, 2].map(|_| rng.random_range(0..3));
                 let hi = lo.map(|l| rng.random_range(l..3));
+                // Now and then a NaN bound: the walk must fall where the searches do.
+                let (x_lo, x_hi) = match rng.random_range(0..25) {
+                    0 => (f64::NAN, c + r),
+                    1 => (c - r, f64::NAN),
+                    _ => (c - r, c + r),
+                };
                 let mut got: Vec<u32> = Vec::new();
-                block.each_in_slab(lo, hi, c - r, c + r, &mut cursors, |q| got.push(q.index));
+                block.each_in_slab(lo, hi, x_lo, x_hi, &mut cursors, |q| got.push(q.index));
                 let mut want: Vec<u32> = Vec::new();
                 for x in lo[0]..=hi[0] {
                     for y in lo[1]..=hi[1] {
                         for z in lo[2]..=hi[2] {
-                            want.extend(x_slab(grid.points_of_cell(&[x, y, z]), c - r, c + r).iter().map(|q| q.index));
+                            want.extend(x_slab(grid.points_of_cell(&[x, y, z]), x_lo, x_hi).iter().map(|q| q.index));
                         }
                     }
                 }
-                assert_eq!(got, want, "order {order}, slab {}..={}, box {lo:?}..={hi:?}", c - r, c + r);
+                assert_eq!(got, want, "order {order}, slab {x_lo}..={x_hi}, box {lo:?}..={hi:?}");
             }
         }
     }

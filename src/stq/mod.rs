@@ -149,7 +149,8 @@ pub fn density_of(neighbours: &[(f32, u32)]) -> f32 {
     // root is correctly rounded either way), summed in list order as one at a time would be.
     // Every rewritten list takes K roots: for K = 16, about 60 ns a list one at a time and
     // 35 ns two at a time on the benchmark machine (a loop over 1,000 lists).
-    let mut sum = 0.0f64;
+    // -0.0, where `Sum` for f64 starts.
+    let mut sum = -0.0f64;
     let mut pairs = neighbours.chunks_exact(2);
     for pair in &mut pairs {
         let roots = sqrt_pair(pair[0].0 as f64, pair[1].0 as f64);
@@ -368,23 +369,28 @@ mod tests {
         }
     }
 
-    /// The paired roots give the bits of one root at a time summed in order, for lists of
-    /// every length from 0 to 33 (odd and even) of d² spread over many magnitudes, with zeros.
+    /// The paired roots give the bits of one root at a time summed in order (`Sum`, as before
+    /// the pairs), for lists of every length from 0 to 33 (odd and even) of d² spread over
+    /// many magnitudes, with zeros of both signs and lists of -0.0 alone.
     #[test]
     fn density_of_matches_one_root_at_a_time() {
         let mut rng = ChaCha8Rng::seed_from_u64(9);
         for len in 0..34 {
             for _ in 0..200 {
+                // Mostly positive d², some zeros of either sign; some lists all -0.0.
+                let all_negative_zero = rng.random_bool(0.05);
                 let nb: Vec<(f32, u32)> = (0..len)
                     .map(|j| {
-                        let d2 = if rng.random_bool(0.05) { 0.0 } else { 10f32.powf(rng.random_range(-9.0..3.0)) };
+                        let d2 = match rng.random_range(0..40) {
+                            _ if all_negative_zero => -0.0,
+                            0 => 0.0,
+                            1 => -0.0,
+                            _ => 10f32.powf(rng.random_range(-9.0..3.0)),
+                        };
                         (d2, j)
                     })
                     .collect();
-                let mut sum = 0.0f64;
-                for &(q, _) in &nb {
-                    sum += (q as f64).sqrt();
-                }
+                let sum: f64 = nb.iter().map(|&(q, _)| (q as f64).sqrt()).sum();
                 let want = if nb.is_empty() { f32::INFINITY } else { (1.0 / sum) as f32 };
                 assert_eq!(density_of(&nb).to_bits(), want.to_bits(), "{nb:?}");
             }
