@@ -366,6 +366,8 @@ impl<'a> Block<'a> {
     /// points, visited in their x order, ask for slabs that start a step or two apart, and the
     /// walk replaces two binary searches a cell (each a chain of dependent loads) with a few
     /// steps.
+    // The negated comparisons are the point: they are `x_slab`'s, NaN included.
+    #[allow(clippy::neg_cmp_op_on_partial_ord)]
     pub fn each_in_slab(
         &self,
         lo: Cell,
