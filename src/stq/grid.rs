@@ -43,24 +43,26 @@ impl Clone for PointGrid {
     fn clone(&self) -> Self {
         PointGrid {
             cell: self.cell,
-            cells: clone_with_spare(&self.cells),
+            cells: clone_lists_with_spare(&self.cells),
             unsorted: self.unsorted.clone(),
             len: self.len,
         }
     }
 }
 
+/// A copy of a list with the same spare capacity (a derived clone has none).
+pub(crate) fn clone_with_spare<T: Clone>(list: &Vec<T>) -> Vec<T> {
+    let mut copy = Vec::with_capacity(list.capacity());
+    copy.extend_from_slice(list);
+    copy
+}
+
 /// A copy of a map of lists in which each list keeps its spare capacity.
-pub(crate) fn clone_with_spare<K: Clone + Eq + std::hash::Hash, T: Clone>(
+pub(crate) fn clone_lists_with_spare<K: Clone + Eq + std::hash::Hash, T: Clone>(
     map: &CellMap<K, Vec<T>>,
 ) -> CellMap<K, Vec<T>> {
-    let mut copy = map.clone();
-    for (key, list) in copy.iter_mut() {
-        let original = &map[key];
-        let mut spare = Vec::with_capacity(original.capacity());
-        spare.extend_from_slice(original);
-        *list = spare;
-    }
+    let mut copy = CellMap::with_capacity_and_hasher(map.capacity(), Default::default());
+    copy.extend(map.iter().map(|(key, list)| (key.clone(), clone_with_spare(list))));
     copy
 }
 

@@ -26,8 +26,8 @@
 use rayon::prelude::*;
 
 use super::grid::{
-    cells_around, clone_with_spare, from_order_key, order_key, prefetch, x_slab, Block, Cell, Entry, PointGrid,
-    SlabCursors,
+    cells_around, clone_lists_with_spare, clone_with_spare, from_order_key, order_key, prefetch, x_slab, Block, Cell,
+    Entry, PointGrid, SlabCursors,
 };
 use super::{density_of, eq4_neighbourhood, near_occupied, quantile, voxel_key, within_radius, StqParams, StqResult};
 use super::{CellMap, CellSet};
@@ -152,30 +152,25 @@ pub struct IncrementalStq {
 /// copies of the state after step 14.
 impl Clone for IncrementalStq {
     fn clone(&self) -> Self {
-        fn spare<T: Clone>(v: &Vec<T>) -> Vec<T> {
-            let mut copy = Vec::with_capacity(v.capacity());
-            copy.extend_from_slice(v);
-            copy
-        }
         IncrementalStq {
             params: self.params.clone(),
-            xyz: spare(&self.xyz),
-            in_window: spare(&self.in_window),
-            occupancy: clone_with_spare(&self.occupancy),
+            xyz: clone_with_spare(&self.xyz),
+            in_window: clone_with_spare(&self.in_window),
+            occupancy: clone_lists_with_spare(&self.occupancy),
             occupied_voxels: self.occupied_voxels,
-            searched: spare(&self.searched),
+            searched: clone_with_spare(&self.searched),
             survivors: self.survivors.clone(),
             k: self.k,
-            neighbours: spare(&self.neighbours),
-            density: spare(&self.density),
-            peak: spare(&self.peak),
-            wide: spare(&self.wide),
-            wide_ids: spare(&self.wide_ids),
+            neighbours: clone_with_spare(&self.neighbours),
+            density: clone_with_spare(&self.density),
+            peak: clone_with_spare(&self.peak),
+            wide: clone_with_spare(&self.wide),
+            wide_ids: clone_with_spare(&self.wide_ids),
             wide_edge: self.wide_edge,
-            is_added: spare(&self.is_added),
-            is_removed: spare(&self.is_removed),
-            survivor_list: spare(&self.survivor_list),
-            survivor_density: spare(&self.survivor_density),
+            is_added: clone_with_spare(&self.is_added),
+            is_removed: clone_with_spare(&self.is_removed),
+            survivor_list: clone_with_spare(&self.survivor_list),
+            survivor_density: clone_with_spare(&self.survivor_density),
         }
     }
 }
