@@ -3,6 +3,10 @@
 //! B_t ∩ radius (the baseline), same run, same points. Run with `make bench`; results go
 //! to BENCHMARKS.md. `STQ_BENCH_REPEATS` sets the repeats (default 3; medians printed),
 //! `STQ_BENCH_SCRATCH_REPEATS` those of the from-scratch baseline (default the same).
+//! `STQ_BENCH_INTERLEAVED=N` also times step 1 and step 15 alternately, N pairs.
+//! For profiling one step alone: `STQ_PERF_CTL=FIFO` (a `perf record --control fifo:FIFO -D -1`
+//! control fifo) runs steps 1 to `STQ_PERF_STEP`−1 (default 15), then `STQ_PERF_N` (default 4)
+//! copies of step `STQ_PERF_STEP`, sampling enabled around each alone, and exits.
 
 use std::time::Instant;
 
@@ -37,6 +41,30 @@ fn main() {
     );
 
     let params = &cfg.stq;
+    if let Ok(ctl) = std::env::var("STQ_PERF_CTL") {
+        use std::io::Write;
+        let which = env("STQ_PERF_STEP").unwrap_or(STEPS);
+        assert!((1..=STEPS).contains(&which), "STQ_PERF_STEP must be 1 to {STEPS}");
+        let n = env("STQ_PERF_N").unwrap_or(4);
+        let mut before = IncrementalStq::new(params);
+        for (centre, new) in &steps[..which - 1] {
+            before.step(new, *centre);
+        }
+        let mut f =
+            std::fs::OpenOptions::new().write(true).open(&ctl).unwrap_or_else(|e| panic!("STQ_PERF_CTL {ctl}: {e}"));
+        for _ in 0..n {
+            let mut inc = before.clone();
+            f.write_all(b"enable\n").unwrap();
+            f.flush().unwrap();
+            let start = Instant::now();
+            inc.step(&steps[which - 1].1, steps[which - 1].0);
+            let t = start.elapsed().as_secs_f64();
+            f.write_all(b"disable\n").unwrap();
+            f.flush().unwrap();
+            println!("perf step {which}: {t:.3} s");
+        }
+        return;
+    }
     let mut inc_times = vec![Vec::new(); STEPS];
     let mut kept = vec![Vec::new(); STEPS];
     for _ in 0..repeats {

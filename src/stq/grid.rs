@@ -513,13 +513,18 @@ fn offer_sorted(list: &[Entry], p: &[f32; 3], me: u32, k: usize, best: &mut Vec<
     }
     let x = p[0];
     let mid = list.partition_point(|q| q.p[0] < x);
-    for q in &list[mid..] {
+    // The k points around `p`'s x first, from both sides: they fill `best` with points near
+    // in x, so its k-th is a tighter bound for the walks than k points from one side give
+    // (fewer points walked, and fewer of them inserted).
+    let (lo, hi) = (mid.saturating_sub(k / 2), (mid + k.div_ceil(2)).min(list.len()));
+    offer(&list[lo..hi], p, me, k, best);
+    for q in &list[hi..] {
         if best.len() == k && beyond_along_x(q.p[0] as f64 - x as f64, best[k - 1].0) {
             break;
         }
         offer_one(q, p, me, k, best);
     }
-    for q in list[..mid].iter().rev() {
+    for q in list[..lo].iter().rev() {
         if best.len() == k && beyond_along_x(x as f64 - q.p[0] as f64, best[k - 1].0) {
             break;
         }

@@ -39,7 +39,6 @@ type Voxel = (i32, i32, i32);
 struct Scratch {
     /// Newcomers within the survivor's K-th distance, as [`order_key`]s.
     fresh: Vec<u64>,
-    merged: Vec<(f32, u32)>,
     /// Where the newcomers' x slabs started in the cell's block, for the next survivor.
     cursors: SlabCursors,
     /// (survivor, now wide) for each wide flag that changes.
@@ -89,6 +88,25 @@ impl<'a> RowSlots<'a> {
     unsafe fn read(&self, i: usize, k: usize) -> &[(f32, u32)] {
         assert!(i < self.points && k <= self.kk);
         std::slice::from_raw_parts(self.lists.add(i * self.kk), k)
+    }
+
+    /// The first `k` entries of row `i`, to be changed in place.
+    ///
+    /// # Safety
+    /// No other task reads or writes row `i` while the slice lives.
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn row_mut(&self, i: usize, k: usize) -> &mut [(f32, u32)] {
+        assert!(i < self.points && k <= self.kk);
+        std::slice::from_raw_parts_mut(self.lists.add(i * self.kk), k)
+    }
+
+    /// Sets row `i`'s density.
+    ///
+    /// # Safety
+    /// As [`Self::row_mut`].
+    unsafe fn set_density(&self, i: usize, density: f32) {
+        assert!(i < self.points);
+        *self.density.add(i) = density;
     }
 
     /// Sets row `i`'s first entries to `nb` and its density.
@@ -368,14 +386,18 @@ impl IncrementalStq {
         let query = |block: &Block, e: &Entry| {
             grid.nearest_in_block(block, &e.p, e.index, k).unwrap_or_else(|| grid.nearest(&this.xyz, e.index, k))
         };
-        // Writes survivor `i`'s new list and notes when its wide flag flips.
-        let write = |i: u32, nb: &[(f32, u32)], flips: &mut Vec<(u32, bool)>| {
-            // SAFETY: row `i` belongs to the calling task alone (see `RowSlots`).
-            unsafe { slots.write(i as usize, nb, density_of(nb)) };
+        // Notes when survivor `i`'s wide flag flips with its new list `nb`.
+        let note_wide = |i: u32, nb: &[(f32, u32)], flips: &mut Vec<(u32, bool)>| {
             let wide = k > 0 && is_wide(nb[k - 1].0, edge);
             if wide != this.wide[i as usize] {
                 flips.push((i, wide));
             }
+        };
+        // Writes survivor `i`'s new list and notes when its wide flag flips.
+        let write = |i: u32, nb: &[(f32, u32)], flips: &mut Vec<(u32, bool)>| {
+            // SAFETY: row `i` belongs to the calling task alone (see `RowSlots`).
+            unsafe { slots.write(i as usize, nb, density_of(nb)) };
+            note_wide(i, nb, flips);
         };
         let rewrites: Vec<Rewrites> = if requery_all {
             // Every survivor re-queried, cell by cell: the 27 cells around are looked up once.
@@ -417,14 +439,18 @@ impl IncrementalStq {
                     };
                     write(e.index, &nb, &mut scratch.flips);
                     true
-                } else if this.merge_newcomers(
+                } else if this.find_newcomers(
                     e,
                     unsafe { slots.read(i, old) },
                     &newcomers,
                     blocks.map(|b| b.0),
                     scratch,
                 ) {
-                    write(e.index, &scratch.merged, &mut scratch.flips);
+                    // SAFETY: as above; the read slice is gone.
+                    let row = unsafe { slots.row_mut(i, old) };
+                    merge_in_place(row, &scratch.fresh);
+                    unsafe { slots.set_density(i, density_of(row)) };
+                    note_wide(e.index, row, &mut scratch.flips);
                     true
                 } else {
                     false
@@ -572,12 +598,12 @@ impl IncrementalStq {
         self.wide_edge = edge;
     }
 
-    /// Merges this step's newcomers into survivor `e`'s list `kept` (its K nearest at the last
-    /// step) into `scratch.merged`; false when no newcomer is within its K-th distance, so the
+    /// The newcomers that enter survivor `e`'s list `kept` (its K nearest at the last step),
+    /// into `scratch.fresh` as ascending [`order_key`]s; false when there are none, so the
     /// list stands (a newcomer that enters the list has d² at most the old K-th, so it lies in
     /// that closed ball). `near`, the newcomers around the survivor's cell, saves the grid
     /// lookups when the ball stays within it.
-    fn merge_newcomers(
+    fn find_newcomers(
         &self,
         e: &Entry,
         kept: &[(f32, u32)],
@@ -590,7 +616,7 @@ impl IncrementalStq {
             return false;
         }
         let p = &e.p;
-        let Scratch { fresh, merged, cursors, .. } = scratch;
+        let Scratch { fresh, cursors, .. } = scratch;
         let (kth, last) = kept[k - 1];
         let bound = order_key(kth, last);
         let radius = kth_ball_radius(kth);
@@ -598,10 +624,18 @@ impl IncrementalStq {
         fresh.clear();
         // The newcomers' cells are sorted by x: only the slab |Δx| ≤ radius can be in the ball.
         let (x_lo, x_hi) = (p[0] as f64 - radius, p[0] as f64 + radius);
+        // Each key is written and kept only when it is below the bound, without a branch on
+        // it: about one candidate in six enters, a coin toss to the predictor.
         let mut offer = |q: &Entry| {
             let key = order_key(super::d2(p, &q.p), q.index);
-            if key < bound {
-                fresh.push(key);
+            if fresh.len() == fresh.capacity() {
+                fresh.reserve(64);
+            }
+            // SAFETY: the slot at `len` lies within the capacity just ensured; `len` grows by
+            // one only over the key just written there.
+            unsafe {
+                fresh.as_mut_ptr().add(fresh.len()).write(key);
+                fresh.set_len(fresh.len() + (key < bound) as usize);
             }
         };
         match near.filter(|n| n.covers(lo, hi)) {
@@ -613,26 +647,8 @@ impl IncrementalStq {
                 });
             }
         }
-        if fresh.is_empty() {
-            return false;
-        }
-        // Both lists ascending by (d², index): merge them, keeping the first k. Without
-        // branches on which list gives the next entry (a coin toss to the predictor): `fresh`
-        // ends in a sentinel that is never taken (no key is above it), and `kept` has k
-        // entries, so neither index runs out before k are taken.
         fresh.sort_unstable();
-        fresh.push(u64::MAX);
-        debug_assert_eq!(kept.len(), k);
-        merged.clear();
-        let (mut a, mut b) = (0, 0);
-        for _ in 0..k {
-            let (old, new) = (kept[a], fresh[b]);
-            let take_new = new < order_key(old.0, old.1);
-            merged.push(if take_new { from_order_key(new) } else { old });
-            b += take_new as usize;
-            a += !take_new as usize;
-        }
-        true
+        !fresh.is_empty()
     }
 
     /// Rebuilds the survivor grid when its cell edge is off by more than 2× from 2.5× the
@@ -726,6 +742,28 @@ impl IncrementalStq {
     }
 }
 
+/// Merges the ascending keys `fresh` into the ascending list `row` in place, keeping its
+/// length: `row` ends as the first `row.len()` of the union by (d², index). Backwards, from
+/// the largest of both, so each entry moves at most once and entries below the smallest
+/// fresh key are not touched; the first `fresh.len()` taken (the union's largest) are
+/// dropped. No key of `fresh` is in `row` (a newcomer was in no list).
+fn merge_in_place(row: &mut [(f32, u32)], fresh: &[u64]) {
+    let k = row.len();
+    // Positions in the union, in `row` and in `fresh`, each one past the next to take.
+    let (mut o, mut a, mut b) = (k + fresh.len(), k, fresh.len());
+    while b > 0 {
+        let take_new = a == 0 || fresh[b - 1] > order_key(row[a - 1].0, row[a - 1].1);
+        o -= 1;
+        let entry = if take_new { from_order_key(fresh[b - 1]) } else { row[a - 1] };
+        // o > a - 1 while b > 0: the entry written never overwrites one still to be read.
+        if o < k {
+            row[o] = entry;
+        }
+        b -= take_new as usize;
+        a -= !take_new as usize;
+    }
+}
+
 /// Whether a survivor whose k-th neighbour is `kth` (d²) away can have neighbours beyond the
 /// 27 cells around its own, of edge `edge`: such a survivor is looked at wherever the step's
 /// changes lie. The margin keeps the ball's cell range within the 27 whatever the rounding
@@ -759,6 +797,34 @@ mod tests {
             stq.survivor_ids(&mut out);
             let want: Vec<u32> = (0..n).filter(|&i| stq.searched[i]).map(|i| i as u32).collect();
             assert_eq!(out, want, "{n} points");
+        }
+    }
+
+    /// The in-place merge keeps what merging both lists and cutting to the list's length does:
+    /// fresh keys below, among and above the list's, more fresh keys than the list holds, ties
+    /// on d² broken by index, empty lists of either kind.
+    #[test]
+    fn merge_in_place_matches_a_sorted_union() {
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        for _ in 0..3000 {
+            let k = rng.random_range(0..20);
+            let f = rng.random_range(0..30);
+            // Few distinct d², so ties are common; distinct indices across both lists.
+            let mut ids: Vec<u32> = (0..(k + f) as u32).collect();
+            for i in (1..ids.len()).rev() {
+                ids.swap(i, rng.random_range(0..=i));
+            }
+            let d2 = |rng: &mut ChaCha8Rng| rng.random_range(0..8) as f32 * 0.25;
+            let mut row: Vec<(f32, u32)> = ids[..k].iter().map(|&i| (d2(&mut rng), i)).collect();
+            row.sort_by_key(|e| order_key(e.0, e.1));
+            let mut fresh: Vec<u64> = ids[k..].iter().map(|&i| order_key(d2(&mut rng), i)).collect();
+            fresh.sort_unstable();
+            let mut want: Vec<u64> = row.iter().map(|e| order_key(e.0, e.1)).chain(fresh.iter().copied()).collect();
+            want.sort_unstable();
+            want.truncate(k);
+            merge_in_place(&mut row, &fresh);
+            let got: Vec<u64> = row.iter().map(|e| order_key(e.0, e.1)).collect();
+            assert_eq!(got, want, "k {k}, {f} fresh");
         }
     }
 
