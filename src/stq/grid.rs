@@ -501,7 +501,8 @@ pub fn from_order_key(key: u64) -> (f32, u32) {
 /// Cells up to this long are scanned whole by [`offer_sorted`].
 const SHORT_CELL: usize = 32;
 
-/// [`offer`] for a cell sorted by x: from `p`'s x outwards in both directions, each
+/// [`offer`] for a cell sorted by x: while `best` is not full, first the points nearest `p`'s
+/// x from both sides until it is; then from there outwards in both directions, each
 /// direction stopping once |Δx| alone puts a point beyond the full `best` (so are all after
 /// it). Offers a subset of the points that contains every one `offer` would keep, so `best`
 /// ends the same.
@@ -513,10 +514,13 @@ fn offer_sorted(list: &[Entry], p: &[f32; 3], me: u32, k: usize, best: &mut Vec<
     }
     let x = p[0];
     let mid = list.partition_point(|q| q.p[0] < x);
-    // The k points around `p`'s x first, from both sides: they fill `best` with points near
-    // in x, so its k-th is a tighter bound for the walks than k points from one side give
-    // (fewer points walked, and fewer of them inserted).
-    let (lo, hi) = (mid.saturating_sub(k / 2), (mid + k.div_ceil(2)).min(list.len()));
+    // A `best` not yet full (the query's own cell) is first filled from up to k points around
+    // `p`'s x, from both sides (clipped at the list's ends; `me` may be among them): its k-th
+    // is then a tighter bound for the walks than k points from one side give (fewer points
+    // walked, and fewer inserted). A full `best` walks from `mid` at once, so a cell wholly on
+    // one side of `p` stops at its first point when that is already too far.
+    let (lo, hi) =
+        if best.len() < k { (mid.saturating_sub(k / 2), (mid + k.div_ceil(2)).min(list.len())) } else { (mid, mid) };
     offer(&list[lo..hi], p, me, k, best);
     for q in &list[hi..] {
         if best.len() == k && beyond_along_x(q.p[0] as f64 - x as f64, best[k - 1].0) {

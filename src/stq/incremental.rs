@@ -427,8 +427,8 @@ impl IncrementalStq {
             // B_t's arrival-ordered array is not read. Returns whether the row was rewritten.
             let update = |e: &Entry, blocks: Option<(&Block, &Block)>, scratch: &mut Scratch| -> bool {
                 let i = e.index as usize;
-                // SAFETY (both reads): row `i` belongs to the calling task alone, and each
-                // slice is dropped before the row is written.
+                // SAFETY (every access to row `i` below): the row belongs to the calling task
+                // alone, and each slice read from it is dropped before it is written.
                 let requery = is_added[i]
                     || (!removed.is_empty()
                         && unsafe { slots.read(i, old) }.iter().any(|&(_, j)| is_removed[j as usize]));
@@ -446,10 +446,12 @@ impl IncrementalStq {
                     blocks.map(|b| b.0),
                     scratch,
                 ) {
-                    // SAFETY: as above; the read slice is gone.
+                    // SAFETY: as above; the slice read for the bound is gone, and `row` is the
+                    // only reference to the row while it lives.
                     let row = unsafe { slots.row_mut(i, old) };
                     merge_in_place(row, &scratch.fresh);
-                    unsafe { slots.set_density(i, density_of(row)) };
+                    let density = density_of(row);
+                    unsafe { slots.set_density(i, density) };
                     note_wide(e.index, row, &mut scratch.flips);
                     true
                 } else {
@@ -625,7 +627,7 @@ impl IncrementalStq {
         // The newcomers' cells are sorted by x: only the slab |Δx| ≤ radius can be in the ball.
         let (x_lo, x_hi) = (p[0] as f64 - radius, p[0] as f64 + radius);
         // Each key is written and kept only when it is below the bound, without a branch on
-        // it: about one candidate in six enters, a coin toss to the predictor.
+        // it: about one candidate in six enters, in no order the predictor can learn.
         let mut offer = |q: &Entry| {
             let key = order_key(super::d2(p, &q.p), q.index);
             if fresh.len() == fresh.capacity() {
@@ -755,7 +757,8 @@ fn merge_in_place(row: &mut [(f32, u32)], fresh: &[u64]) {
         let take_new = a == 0 || fresh[b - 1] > order_key(row[a - 1].0, row[a - 1].1);
         o -= 1;
         let entry = if take_new { from_order_key(fresh[b - 1]) } else { row[a - 1] };
-        // o > a - 1 while b > 0: the entry written never overwrites one still to be read.
+        // o == a + b before the step, so o ≥ a here (b ≥ 1): the entry written lands at or
+        // past `a`, never on row[..a], which is still to be read.
         if o < k {
             row[o] = entry;
         }
