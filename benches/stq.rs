@@ -13,13 +13,22 @@ use std::time::Instant;
 mod common;
 
 use unitedvln::pipeline::PipelineConfig;
-use unitedvln::stq::{search_then_query, within_radius, IncrementalStq};
+use unitedvln::stq::{search_then_query, within_radius, IncrementalStq, StqParams};
 
 const STEPS: usize = 15;
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[v.len() / 2]
+}
+
+/// The sampler after `steps`: the state a timed copy of the next step starts from.
+fn state_after(params: &StqParams, steps: &[([f64; 3], Vec<[f32; 3]>)]) -> IncrementalStq {
+    let mut inc = IncrementalStq::new(params);
+    for (centre, new) in steps {
+        inc.step(new, *centre);
+    }
+    inc
 }
 
 fn main() {
@@ -46,10 +55,7 @@ fn main() {
         let which = env("STQ_PERF_STEP").unwrap_or(STEPS);
         assert!((1..=STEPS).contains(&which), "STQ_PERF_STEP must be 1 to {STEPS}");
         let n = env("STQ_PERF_N").unwrap_or(4);
-        let mut before = IncrementalStq::new(params);
-        for (centre, new) in &steps[..which - 1] {
-            before.step(new, *centre);
-        }
+        let before = state_after(params, &steps[..which - 1]);
         let mut f =
             std::fs::OpenOptions::new().write(true).open(&ctl).unwrap_or_else(|e| panic!("STQ_PERF_CTL {ctl}: {e}"));
         for _ in 0..n {
@@ -80,10 +86,7 @@ fn main() {
     // both see the same load on a shared machine: the ratio the target is about.
     let interleaved = env("STQ_BENCH_INTERLEAVED").unwrap_or(0);
     if interleaved > 0 {
-        let mut before_last = IncrementalStq::new(params);
-        for (centre, new) in &steps[..STEPS - 1] {
-            before_last.step(new, *centre);
-        }
+        let before_last = state_after(params, &steps[..STEPS - 1]);
         let (mut first, mut last) = (Vec::new(), Vec::new());
         for _ in 0..interleaved {
             let mut inc = IncrementalStq::new(params);

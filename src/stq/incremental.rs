@@ -114,9 +114,8 @@ impl<'a> RowSlots<'a> {
     /// # Safety
     /// No other task reads or writes row `i` meanwhile.
     unsafe fn write(&self, i: usize, nb: &[(f32, u32)], density: f32) {
-        assert!(i < self.points && nb.len() <= self.kk);
-        std::ptr::copy_nonoverlapping(nb.as_ptr(), self.lists.add(i * self.kk), nb.len());
-        *self.density.add(i) = density;
+        self.row_mut(i, nb.len()).copy_from_slice(nb);
+        self.set_density(i, density);
     }
 
     /// Asks for row `i`'s cache lines (a hint; reads nothing).
@@ -783,6 +782,7 @@ fn kth_ball_radius(kth: f32) -> f64 {
 
 #[cfg(test)]
 mod tests {
+    use rand::seq::SliceRandom;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
@@ -814,9 +814,7 @@ mod tests {
             let f = rng.random_range(0..30);
             // Few distinct d², so ties are common; distinct indices across both lists.
             let mut ids: Vec<u32> = (0..(k + f) as u32).collect();
-            for i in (1..ids.len()).rev() {
-                ids.swap(i, rng.random_range(0..=i));
-            }
+            ids.shuffle(&mut rng);
             let d2 = |rng: &mut ChaCha8Rng| rng.random_range(0..8) as f32 * 0.25;
             let mut row: Vec<(f32, u32)> = ids[..k].iter().map(|&i| (d2(&mut rng), i)).collect();
             row.sort_by_key(|e| order_key(e.0, e.1));
