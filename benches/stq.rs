@@ -101,11 +101,17 @@ fn main() {
         }
         let min = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
         let (fm, lm) = (min(&first), min(&last));
+        // Each pair's own ratio: its two steps ran seconds apart, so a slow phase of the
+        // machine that lasts longer than a pair slows both and cancels out of it.
+        let ratios: Vec<f64> = first.iter().zip(&last).map(|(f, l)| l / f).collect();
+        let listed: Vec<String> = ratios.iter().map(|r| format!("{r:.2}")).collect();
         let (f, l) = (median(first), median(last));
         println!(
-            "interleaved, {interleaved} pairs: medians step 1 {f:.3} s, step 15 {l:.3} s, {:.2}x; minima {fm:.3} s, {lm:.3} s, {:.2}x",
+            "interleaved, {interleaved} pairs: medians step 1 {f:.3} s, step 15 {l:.3} s, {:.2}x; minima {fm:.3} s, {lm:.3} s, {:.2}x; pair ratios {} (median {:.2}x)",
             l / f,
-            lm / fm
+            lm / fm,
+            listed.join(" "),
+            median(ratios)
         );
     }
     // From scratch is measured at steps 1, 6 and 15 (Σ_t |B_t| over every step would take

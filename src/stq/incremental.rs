@@ -4,8 +4,8 @@
 //! threshold); `tests/stq.rs` checks that on every step of several episodes.
 //!
 //! What a step changes, and what is recomputed:
-//! - the radius window moves with the camera: points enter and leave it (a linear pass of
-//!   one f64 distance per point of B_t);
+//! - the radius window moves with the camera: points enter and leave it (only the new points
+//!   and those in buckets the window's sphere cuts are tested, see `window`);
 //! - occupancy counts change only in the voxels of entering/leaving points; Eq. 4 is
 //!   re-tested for entering points and for the window points within reach of a voxel whose
 //!   occupied state flipped;
@@ -29,7 +29,8 @@ use super::grid::{
     cells_around, clone_lists_with_spare, clone_with_spare, from_order_key, order_key, prefetch, x_slab, Block, Cell,
     Entry, PointGrid, SlabCursors,
 };
-use super::{density_of, eq4_neighbourhood, near_occupied, quantile, voxel_key, within_radius, StqParams, StqResult};
+use super::window::RadiusWindow;
+use super::{density_of, eq4_neighbourhood, near_occupied, quantile, voxel_key, StqParams, StqResult};
 use super::{CellMap, CellSet};
 
 type Voxel = (i32, i32, i32);
@@ -43,13 +44,16 @@ struct Scratch {
     cursors: SlabCursors,
     /// (survivor, now wide) for each wide flag that changes.
     flips: Vec<(u32, bool)>,
+    /// The survivors whose rows were rewritten.
+    rows: Vec<u32>,
 }
 
-/// What one task of the neighbour update reports: its wide flags that changed, and the
-/// cells holding rows it rewrote.
+/// What one task of the neighbour update reports: its wide flags that changed, the rows it
+/// rewrote and the cells holding them.
 #[derive(Default)]
 struct Rewrites {
     flips: Vec<(u32, bool)>,
+    rows: Vec<u32>,
     cells: Vec<Cell>,
 }
 
@@ -131,7 +135,8 @@ pub struct IncrementalStq {
     params: StqParams,
     /// B_t in arrival order; indices into it are the point ids.
     xyz: Vec<[f32; 3]>,
-    in_window: Vec<bool>,
+    /// Which points of B_t are within the radius of the last step's centre.
+    window: RadiusWindow,
     /// Window points per occupancy voxel.
     occupancy: CellMap<Voxel, Vec<u32>>,
     occupied_voxels: usize,
@@ -172,7 +177,7 @@ impl Clone for IncrementalStq {
         IncrementalStq {
             params: self.params.clone(),
             xyz: clone_with_spare(&self.xyz),
-            in_window: clone_with_spare(&self.in_window),
+            window: self.window.clone(),
             occupancy: clone_lists_with_spare(&self.occupancy),
             occupied_voxels: self.occupied_voxels,
             searched: clone_with_spare(&self.searched),
@@ -199,7 +204,7 @@ impl IncrementalStq {
         IncrementalStq {
             params: params.clone(),
             xyz: Vec::new(),
-            in_window: Vec::new(),
+            window: RadiusWindow::new(params.radius),
             occupancy: CellMap::default(),
             occupied_voxels: 0,
             searched: Vec::new(),
@@ -230,7 +235,6 @@ impl IncrementalStq {
         let n = self.xyz.len() + new_points.len();
         assert!(n <= u32::MAX as usize, "B_t indices fit in u32");
         self.xyz.extend_from_slice(new_points);
-        self.in_window.resize(n, false);
         self.searched.resize(n, false);
         self.neighbours.resize(n * kk, (0.0, 0));
         self.density.resize(n, 0.0);
@@ -238,30 +242,13 @@ impl IncrementalStq {
         self.wide.resize(n, false);
         self.is_added.resize(n, false);
         self.is_removed.resize(n, false);
-
-        let (entering, leaving) = self.move_window(&centre);
+        let (entering, leaving) = self.window.step(&self.xyz, &centre);
         let flipped = self.update_occupancy(&entering, &leaving);
         let (added, removed) = self.update_search(&entering, &leaving, &flipped);
         let survivors = self.update_neighbours(&added, &removed);
         let result = self.sample(&survivors);
         self.survivor_list = survivors;
         result
-    }
-
-    /// Points that enter and leave the window, ascending.
-    fn move_window(&mut self, centre: &[f64; 3]) -> (Vec<u32>, Vec<u32>) {
-        let radius = self.params.radius;
-        let changed: Vec<u32> = (0..self.xyz.len())
-            .into_par_iter()
-            .with_min_len(4096)
-            .filter(|&i| within_radius(&self.xyz[i], centre, radius) != self.in_window[i])
-            .map(|i| i as u32)
-            .collect();
-        let (entering, leaving): (Vec<u32>, Vec<u32>) = changed.iter().partition(|&&i| !self.in_window[i as usize]);
-        for &i in &changed {
-            self.in_window[i as usize] = !self.in_window[i as usize];
-        }
-        (entering, leaving)
     }
 
     /// Updates the voxels' window points; returns the voxels whose occupied state flipped.
@@ -411,7 +398,7 @@ impl IncrementalStq {
                         write(e.index, &query(&block, e), &mut flips);
                     }
                     // Every peak is recomputed after a full re-query: no cells to note.
-                    Rewrites { flips, cells: Vec::new() }
+                    Rewrites { flips, rows: Vec::new(), cells: Vec::new() }
                 })
                 .collect()
         } else {
@@ -437,6 +424,7 @@ impl IncrementalStq {
                         None => grid.nearest(&this.xyz, e.index, k),
                     };
                     write(e.index, &nb, &mut scratch.flips);
+                    scratch.rows.push(e.index);
                     true
                 } else if this.find_newcomers(
                     e,
@@ -452,6 +440,7 @@ impl IncrementalStq {
                     let density = density_of(row);
                     unsafe { slots.set_density(i, density) };
                     note_wide(e.index, row, &mut scratch.flips);
+                    scratch.rows.push(e.index);
                     true
                 } else {
                     false
@@ -480,7 +469,11 @@ impl IncrementalStq {
                     for e in block.own() {
                         wrote |= update(e, Some((&near, &block)), &mut scratch);
                     }
-                    Rewrites { flips: scratch.flips, cells: if wrote { vec![*c] } else { Vec::new() } }
+                    Rewrites {
+                        flips: scratch.flips,
+                        rows: scratch.rows,
+                        cells: if wrote { vec![*c] } else { Vec::new() },
+                    }
                 })
                 .collect();
             rewrites.par_extend(wide.par_chunks(256).map(|chunk| {
@@ -492,7 +485,7 @@ impl IncrementalStq {
                         cells.push(grid.cell_of(&e.p));
                     }
                 }
-                Rewrites { flips: scratch.flips, cells }
+                Rewrites { flips: scratch.flips, rows: scratch.rows, cells }
             }));
             rewrites
         };
@@ -506,8 +499,10 @@ impl IncrementalStq {
         // Every row whose K-th changed was written above, against this edge.
         let mut became_wide = Vec::new();
         let mut written_cells = Vec::new();
-        for Rewrites { flips, cells } in rewrites {
+        let mut written_rows = Vec::new();
+        for Rewrites { flips, rows, cells } in rewrites {
             written_cells.extend(cells);
+            written_rows.extend(rows);
             for (i, wide) in flips {
                 self.wide[i as usize] = wide;
                 if wide {
@@ -522,7 +517,7 @@ impl IncrementalStq {
         if requery_all {
             self.update_peaks(&all);
         } else {
-            self.update_peaks(&self.peaks_to_update(written_cells));
+            self.update_peaks(&self.peaks_to_update(written_cells, written_rows, removed.is_empty()));
         }
         all
     }
@@ -541,20 +536,33 @@ impl IncrementalStq {
         }
     }
 
-    /// The survivors whose peak flag can have changed, given the cells that hold every row
-    /// rewritten this step (each row's density changes only when it is rewritten). A
+    /// The survivors whose peak flag can have changed, given the rows rewritten this step and
+    /// the cells that hold them (a density changes only when its row is rewritten). A rewritten
+    /// row's flag can change, and so can the flag of a survivor that lists a rewritten row. A
     /// survivor that is not wide has its K nearest within its cell and the 26 around it, so
-    /// its flag can change only if one of those cells holds a rewritten row; a wide one is
-    /// always looked at. May list a survivor twice.
-    fn peaks_to_update(&self, written: Vec<Cell>) -> Vec<u32> {
+    /// that needs one of those cells to hold a rewritten row; a wide one is always looked at.
+    ///
+    /// When nothing was removed (`grew`), every rewritten row merged newcomers in or is new:
+    /// a merge only brings neighbours closer, so no density fell (each of the K distances is
+    /// at most what it was, and the rounded sum and quotient are monotonic). A survivor whose
+    /// row stands and that was not a peak then has a neighbour at least as dense as before and
+    /// still denser than itself: only the rows and the standing peaks are looked at. May list a
+    /// survivor twice.
+    fn peaks_to_update(&self, written: Vec<Cell>, rows: Vec<u32>, grew: bool) -> Vec<u32> {
         let near = cells_around(written);
         let grid = &self.survivors;
+        let peak = &self.peak;
         let mut ids: Vec<u32> = near
             .par_iter()
             .with_min_len(64)
-            .flat_map_iter(|c| grid.points_of_cell(c).iter().map(|e| e.index))
+            .flat_map_iter(|c| {
+                grid.points_of_cell(c).iter().map(|e| e.index).filter(move |&i| !grew || peak[i as usize])
+            })
             .collect();
-        ids.extend_from_slice(&self.wide_ids);
+        ids.extend(self.wide_ids.iter().copied().filter(|&i| !grew || peak[i as usize]));
+        if grew {
+            ids.extend(rows);
+        }
         ids
     }
 

@@ -21,6 +21,7 @@ use rayon::prelude::*;
 
 mod grid;
 mod incremental;
+mod window;
 
 /// Hash maps keyed by grid cells and voxels: FxHash, far cheaper than SipHash for small
 /// integer keys, and deterministic.
