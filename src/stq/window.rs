@@ -11,17 +11,23 @@
 
 use rayon::prelude::*;
 
-use super::grid::{clone_with_spare, Cell};
-use super::{floor_i32, within_radius, CellMap};
+use super::grid::clone_with_spare;
+use super::{voxel_key, within_radius, CellMap};
 
 /// Points of B_t that share one bucket, and the box their coordinates (as f64) span.
-#[derive(Clone)]
 struct Bucket {
     ids: Vec<u32>,
     /// How many of `ids` are in the window.
     inside: usize,
     lo: [f64; 3],
     hi: [f64; 3],
+}
+
+/// A copy whose list keeps its spare capacity (see [`RadiusWindow`]'s `Clone`).
+impl Clone for Bucket {
+    fn clone(&self) -> Self {
+        Bucket { ids: clone_with_spare(&self.ids), inside: self.inside, lo: self.lo, hi: self.hi }
+    }
 }
 
 impl Bucket {
@@ -51,7 +57,7 @@ pub struct RadiusWindow {
     /// Whether each point of B_t was within the radius at the last step.
     inside: Vec<bool>,
     buckets: Vec<Bucket>,
-    bucket_of_cell: CellMap<Cell, usize>,
+    bucket_of_cell: CellMap<(i32, i32, i32), usize>,
     /// Points with a coordinate that is not finite: no box bounds their distance, so they are
     /// tested every step (there are none in a valid point cloud).
     unbounded: Vec<u32>,
@@ -65,7 +71,7 @@ impl Clone for RadiusWindow {
             radius: self.radius,
             edge: self.edge,
             inside: clone_with_spare(&self.inside),
-            buckets: self.buckets.iter().map(|b| Bucket { ids: clone_with_spare(&b.ids), ..b.clone() }).collect(),
+            buckets: self.buckets.clone(),
             bucket_of_cell: self.bucket_of_cell.clone(),
             unbounded: clone_with_spare(&self.unbounded),
         }
@@ -141,13 +147,13 @@ impl RadiusWindow {
         let edge = self.edge;
         // Consecutive points mostly share a bucket (they come from one view): the map is
         // looked up only when the bucket changes.
-        let mut last: Option<(Cell, usize)> = None;
+        let mut last: Option<((i32, i32, i32), usize)> = None;
         for (i, p) in xyz.iter().enumerate().skip(from) {
             if !p.iter().all(|v| v.is_finite()) {
                 self.unbounded.push(i as u32);
                 continue;
             }
-            let cell = p.map(|v| floor_i32(v as f64 / edge));
+            let cell = voxel_key(p, edge);
             let b = match last {
                 Some((c, b)) if c == cell => b,
                 _ => {
