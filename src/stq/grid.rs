@@ -79,14 +79,12 @@ impl PointGrid {
     }
 
     pub fn cell_of(&self, p: &[f32; 3]) -> Cell {
-        p.map(|v| floor_i32(v as f64 / self.cell))
+        cell_of(self.cell, p)
     }
 
     /// The range of cells a closed ball of `radius` around `p` can touch, inclusive.
     pub fn cells_of_ball(&self, p: &[f32; 3], radius: f64) -> (Cell, Cell) {
-        let lo = [0, 1, 2].map(|a| floor_i32((p[a] as f64 - radius) / self.cell));
-        let hi = [0, 1, 2].map(|a| floor_i32((p[a] as f64 + radius) / self.cell));
-        (lo, hi)
+        cells_of_ball(self.cell, p, radius)
     }
 
     /// The points of one cell (empty when it holds none).
@@ -105,23 +103,14 @@ impl PointGrid {
     /// Calls `f` with the points of every non-empty cell in the inclusive box `lo..=hi`, until
     /// it returns true; returns whether it did. Walks the box or the grid's cells, whichever
     /// is smaller.
-    pub fn any_in_box(&self, lo: Cell, hi: Cell, mut f: impl FnMut(&[Entry]) -> bool) -> bool {
-        let cells: i64 = (0..3).map(|a| (hi[a] as i64 - lo[a] as i64 + 1).max(0)).product();
-        if cells > self.cells.len() as i64 {
-            return self.cells.iter().any(|(c, list)| (0..3).all(|a| lo[a] <= c[a] && c[a] <= hi[a]) && f(list));
-        }
-        for x in lo[0]..=hi[0] {
-            for y in lo[1]..=hi[1] {
-                for z in lo[2]..=hi[2] {
-                    if let Some(list) = self.cells.get(&[x, y, z]) {
-                        if f(list) {
-                            return true;
-                        }
-                    }
-                }
-            }
-        }
-        false
+    pub fn any_in_box(&self, lo: Cell, hi: Cell, f: impl FnMut(&[Entry]) -> bool) -> bool {
+        any_in_box(
+            lo,
+            hi,
+            self.cells.iter().map(|(c, list)| (c, list.as_slice())),
+            |c| self.cells.get(c).map(Vec::as_slice),
+            f,
+        )
     }
 
     /// Adds a point; [`Self::sort_cells`] must follow before the next block query.
@@ -140,34 +129,53 @@ impl PointGrid {
         // In pieces, so rebuilding the grid over all survivors holds one piece's keys, not 28
         // bytes a point.
         for piece in indices.chunks(1 << 20) {
-            let mut keyed: Vec<(Cell, Entry)> = piece
-                .par_iter()
-                .with_min_len(4096)
-                .map(|&i| {
-                    let p = points[i as usize];
-                    (self.cell_of(&p), Entry { index: i, p })
-                })
-                .collect();
-            // By cell, then index: each cell's run in insertion order.
-            keyed.par_sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.index.cmp(&b.1.index)));
-            for run in keyed.chunk_by(|a, b| a.0 == b.0) {
-                let cell = run[0].0;
-                self.cells.entry(cell).or_default().extend(run.iter().map(|(_, e)| *e));
-                self.unsorted.insert(cell);
-            }
+            let keyed = keyed_by_cell(self.cell, piece, points);
+            self.append_runs(&keyed);
         }
         self.len += indices.len();
+    }
+
+    /// [`Self::insert_many`], also returning the points added as [`FreshPoints`] of this
+    /// grid's cells: both come from one sort.
+    pub fn insert_fresh(&mut self, indices: &[u32], points: &[[f32; 3]]) -> FreshPoints {
+        debug_assert!(indices.windows(2).all(|w| w[0] < w[1]), "indices ascending");
+        let keyed = keyed_by_cell(self.cell, indices, points);
+        self.append_runs(&keyed);
+        self.len += indices.len();
+        FreshPoints::from_keyed(self.cell, keyed)
+    }
+
+    /// Appends each run of `keyed` (sorted by cell, then x, then index) to its cell. A run
+    /// sorted by (x, index) then stably sorted with the cell gives what appending in index
+    /// order and sorting does: ties on x keep the older points first, then index order.
+    fn append_runs(&mut self, keyed: &[(Cell, Entry)]) {
+        for run in keyed.chunk_by(|a, b| a.0 == b.0) {
+            let cell = run[0].0;
+            self.cells.entry(cell).or_default().extend(run.iter().map(|(_, e)| *e));
+            self.unsorted.insert(cell);
+        }
     }
 
     /// Restores every cell's x order after inserts (only the cells inserted into are sorted).
     /// The stable sort finds the sorted run a cell already holds, so it sorts only the
     /// appended tail and merges: linear in the cell, not n log n.
     pub fn sort_cells(&mut self) {
-        // Taken out of the map to be sorted in parallel, then put back.
-        let mut lists: Vec<(Cell, Vec<Entry>)> =
-            self.unsorted.drain().filter_map(|c| self.cells.remove(&c).map(|list| (c, list))).collect();
-        lists.par_iter_mut().with_min_len(64).for_each(|(_, list)| list.sort_by(|a, b| a.p[0].total_cmp(&b.p[0])));
-        self.cells.extend(lists);
+        let by_x = |list: &mut Vec<Entry>| list.sort_by(|a, b| a.p[0].total_cmp(&b.p[0]));
+        if self.unsorted.len() * 8 < self.cells.len() {
+            // A few cells: taken out of the map to be sorted in parallel, then put back.
+            let mut lists: Vec<(Cell, Vec<Entry>)> =
+                self.unsorted.drain().filter_map(|c| self.cells.remove(&c).map(|list| (c, list))).collect();
+            lists.par_iter_mut().with_min_len(64).for_each(|(_, list)| by_x(list));
+            self.cells.extend(lists);
+        } else {
+            // Many (a step that adds points all over B_t): one walk over the map hands out the
+            // lists in place, without removing and re-inserting each.
+            let unsorted = &self.unsorted;
+            let mut lists: Vec<&mut Vec<Entry>> =
+                self.cells.iter_mut().filter(|(c, _)| unsorted.contains(*c)).map(|(_, list)| list).collect();
+            lists.par_iter_mut().with_min_len(64).for_each(|list| by_x(list));
+            self.unsorted.clear();
+        }
     }
 
     /// Queries rely on the x order: refused between inserts and [`Self::sort_cells`].
@@ -342,6 +350,129 @@ impl PointGrid {
             offer_sorted(block.cells[slot as usize], p, me, k, &mut best);
         }
         self.settled(p, c, 1, &best, k).then_some(best)
+    }
+}
+
+/// The cell of edge `cell` that holds `p`.
+fn cell_of(cell: f64, p: &[f32; 3]) -> Cell {
+    p.map(|v| floor_i32(v as f64 / cell))
+}
+
+/// The range of cells of edge `cell` a closed ball of `radius` around `p` can touch, inclusive.
+fn cells_of_ball(cell: f64, p: &[f32; 3], radius: f64) -> (Cell, Cell) {
+    let lo = [0, 1, 2].map(|a| floor_i32((p[a] as f64 - radius) / cell));
+    let hi = [0, 1, 2].map(|a| floor_i32((p[a] as f64 + radius) / cell));
+    (lo, hi)
+}
+
+/// Points keyed by their cell of edge `cell` and sorted by (cell, x, index), in parallel.
+fn keyed_by_cell(cell: f64, indices: &[u32], points: &[[f32; 3]]) -> Vec<(Cell, Entry)> {
+    let mut keyed: Vec<(Cell, Entry)> = indices
+        .par_iter()
+        .with_min_len(4096)
+        .map(|&i| {
+            let p = points[i as usize];
+            (cell_of(cell, &p), Entry { index: i, p })
+        })
+        .collect();
+    keyed
+        .par_sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.p[0].total_cmp(&b.1.p[0])).then(a.1.index.cmp(&b.1.index)));
+    keyed
+}
+
+/// [`PointGrid::any_in_box`] over any cell map: `all` walks it, `get` looks one cell up.
+fn any_in_box<'a>(
+    lo: Cell,
+    hi: Cell,
+    all: impl ExactSizeIterator<Item = (&'a Cell, &'a [Entry])>,
+    get: impl Fn(&Cell) -> Option<&'a [Entry]>,
+    mut f: impl FnMut(&[Entry]) -> bool,
+) -> bool {
+    let cells: i64 = (0..3).map(|a| (hi[a] as i64 - lo[a] as i64 + 1).max(0)).product();
+    if cells > all.len() as i64 {
+        let mut all = all;
+        return all.any(|(c, list)| (0..3).all(|a| lo[a] <= c[a] && c[a] <= hi[a]) && f(list));
+    }
+    for x in lo[0]..=hi[0] {
+        for y in lo[1]..=hi[1] {
+            for z in lo[2]..=hi[2] {
+                if let Some(list) = get(&[x, y, z]) {
+                    if f(list) {
+                        return true;
+                    }
+                }
+            }
+        }
+    }
+    false
+}
+
+/// One step's new points, grouped by the cells of a [`PointGrid`] of the same edge: one array
+/// sorted by (cell, x, index) and each cell's range in it. Built from the sort that inserts
+/// them into the grid ([`PointGrid::insert_fresh`]), so it costs no per-cell allocation, and
+/// its blocks look up small map values instead of lists.
+pub struct FreshPoints {
+    cell: f64,
+    entries: Vec<Entry>,
+    /// Each cell's points: `entries[start..end]`.
+    ranges: CellMap<Cell, (u32, u32)>,
+}
+
+impl FreshPoints {
+    /// The points `indices` of `points` in cells of edge `cell`.
+    pub fn new(cell: f64, indices: &[u32], points: &[[f32; 3]]) -> Self {
+        FreshPoints::from_keyed(cell, keyed_by_cell(cell, indices, points))
+    }
+
+    fn from_keyed(cell: f64, keyed: Vec<(Cell, Entry)>) -> Self {
+        assert!(keyed.len() <= u32::MAX as usize, "fresh points fit u32 ranges");
+        let mut ranges = CellMap::default();
+        let mut start = 0;
+        for run in keyed.chunk_by(|a, b| a.0 == b.0) {
+            ranges.insert(run[0].0, (start as u32, (start + run.len()) as u32));
+            start += run.len();
+        }
+        let entries = keyed.into_iter().map(|(_, e)| e).collect();
+        FreshPoints { cell, entries, ranges }
+    }
+
+    pub fn cell_edge(&self) -> f64 {
+        self.cell
+    }
+
+    /// The cells that hold fresh points, in no particular order.
+    pub fn cells(&self) -> impl Iterator<Item = &Cell> {
+        self.ranges.keys()
+    }
+
+    /// The fresh points of one cell, ascending by x (empty when it holds none).
+    pub fn points_of_cell(&self, cell: &Cell) -> &[Entry] {
+        self.ranges.get(cell).map_or(&[], |&(a, b)| &self.entries[a as usize..b as usize])
+    }
+
+    /// The range of cells a closed ball of `radius` around `p` can touch, inclusive (as the
+    /// grid's [`PointGrid::cells_of_ball`]).
+    pub fn cells_of_ball(&self, p: &[f32; 3], radius: f64) -> (Cell, Cell) {
+        cells_of_ball(self.cell, p, radius)
+    }
+
+    /// As [`PointGrid::any_in_box`].
+    pub fn any_in_box(&self, lo: Cell, hi: Cell, f: impl FnMut(&[Entry]) -> bool) -> bool {
+        let all = self.ranges.iter().map(|(c, &(a, b))| (c, &self.entries[a as usize..b as usize]));
+        any_in_box(lo, hi, all, |c| Some(self.points_of_cell(c)).filter(|l| !l.is_empty()), f)
+    }
+
+    /// As [`PointGrid::block`].
+    pub fn block(&self, centre: Cell) -> Block<'_> {
+        let mut cells: [&[Entry]; 27] = [&[]; 27];
+        for (slot, cell) in cells.iter_mut().enumerate() {
+            let d = slot_offset(slot);
+            *cell = self.points_of_cell(&[centre[0] + d[0], centre[1] + d[1], centre[2] + d[2]]);
+        }
+        for cell in &cells {
+            prefetch(cell);
+        }
+        Block { centre, cells }
     }
 }
 
@@ -754,6 +885,63 @@ mod tests {
 
     /// `insert_many` leaves every cell as one-by-one inserts in index order do: same points,
     /// same order (equal x included), over pieces and into cells that already hold points.
+    /// The fresh points `insert_fresh` returns, and those `FreshPoints::new` builds, are the
+    /// grid of the added points alone: the same cells, each in the same order, by cell lookup,
+    /// by block and by box walk (a box smaller and one larger than the map); the grid they
+    /// were added to ends as `insert_many` leaves it.
+    #[test]
+    fn fresh_points_are_the_grid_of_the_points_added() {
+        let mut rng = ChaCha8Rng::seed_from_u64(23);
+        let points: Vec<[f32; 3]> = (0..6000)
+            .map(|_| [rng.random_range(0..30) as f32 * 0.01, rng.random_range(0.0..0.4), rng.random_range(0.0..0.4)])
+            .collect();
+        let (old, new): (Vec<u32>, Vec<u32>) = (0..points.len() as u32).partition(|i| i % 4 != 0);
+        let mut grid = PointGrid::new(0.05);
+        grid.insert_many(&old, &points);
+        grid.sort_cells();
+        let mut want_grid = grid.clone();
+        let fresh = grid.insert_fresh(&new, &points);
+        grid.sort_cells();
+        want_grid.insert_many(&new, &points);
+        want_grid.sort_cells();
+        let mut alone = PointGrid::new(0.05);
+        alone.insert_many(&new, &points);
+        alone.sort_cells();
+        let ids = |list: &[Entry]| list.iter().map(|e| e.index).collect::<Vec<u32>>();
+        for (cell, list) in &want_grid.cells {
+            assert_eq!(ids(grid.points_of_cell(cell)), ids(list), "grid cell {cell:?}");
+        }
+        for built in [fresh, FreshPoints::new(0.05, &new, &points)] {
+            assert_eq!(built.cells().count(), alone.cells.len());
+            for (cell, list) in &alone.cells {
+                assert_eq!(ids(built.points_of_cell(cell)), ids(list), "fresh cell {cell:?}");
+                let (a, b) = (built.block(*cell), alone.block(*cell));
+                for slot in 0..27 {
+                    assert_eq!(ids(a.cells[slot]), ids(b.cells[slot]), "block of {cell:?}, slot {slot}");
+                }
+            }
+            for (lo, hi) in [([1, 2, 0], [3, 4, 2]), ([-100, -100, -100], [100, 100, 100])] {
+                let walk = |any: &dyn Fn(&mut dyn FnMut(&[Entry]) -> bool)| {
+                    let mut seen = Vec::new();
+                    any(&mut |list| {
+                        seen.extend(ids(list));
+                        false
+                    });
+                    seen.sort_unstable();
+                    seen
+                };
+                let got = walk(&|f| {
+                    built.any_in_box(lo, hi, f);
+                });
+                let want = walk(&|f| {
+                    alone.any_in_box(lo, hi, f);
+                });
+                assert!(!want.is_empty());
+                assert_eq!(got, want, "box {lo:?}..={hi:?}");
+            }
+        }
+    }
+
     #[test]
     fn insert_many_orders_cells_as_single_inserts() {
         let mut rng = ChaCha8Rng::seed_from_u64(5);

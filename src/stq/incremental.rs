@@ -16,8 +16,9 @@
 //!   whose K-th ball is wider than a cell (kept as a list while rows are written, not found
 //!   by a pass over B_t), are looked at, and their lists are rewritten in place;
 //! - a peak flag (K density lookups) changes only where a list or a density changed: it is
-//!   kept per point and recomputed for the survivors in and next to the cells whose rows
-//!   were rewritten, and for the wide ones;
+//!   kept per point and recomputed for the rewritten rows and the standing peaks that list
+//!   one when the step removed nothing (no density fell), else for the survivors in and next
+//!   to the cells whose rows were rewritten, and for the wide ones;
 //! - the Γ quantile (a parallel histogram, then one select in a bin) is recomputed over all
 //!   survivors every step: a linear pass, cheap next to the neighbour queries.
 //!
@@ -27,7 +28,7 @@ use rayon::prelude::*;
 
 use super::grid::{
     cells_around, clone_lists_with_spare, clone_with_spare, from_order_key, order_key, prefetch, x_slab, Block, Cell,
-    Entry, PointGrid, SlabCursors,
+    Entry, FreshPoints, PointGrid, SlabCursors,
 };
 use super::window::RadiusWindow;
 use super::{density_of, eq4_neighbourhood, near_occupied, quantile, voxel_key, StqParams, StqResult};
@@ -153,6 +154,11 @@ pub struct IncrementalStq {
     /// Λ membership of each survivor at the last step (its density at least that of each of
     /// its K nearest).
     peak: Vec<bool>,
+    /// The survivors whose `peak` is set, ascending: Λ at the last step, listed by `sample`.
+    peak_ids: Vec<u32>,
+    /// One bit a point: the rows rewritten this step, set while the peaks are rechecked on a
+    /// step that removed nothing and cleared after.
+    rewritten: Vec<u64>,
     /// Survivors whose K-th ball reaches past one cell edge of the survivor grid
     /// ([`is_wide`]), as a flag per point and a list, kept up to date as rows are written so
     /// that finding them is not a pass over B_t. Valid for the cell edge `wide_edge`.
@@ -186,6 +192,8 @@ impl Clone for IncrementalStq {
             neighbours: clone_with_spare(&self.neighbours),
             density: clone_with_spare(&self.density),
             peak: clone_with_spare(&self.peak),
+            peak_ids: clone_with_spare(&self.peak_ids),
+            rewritten: clone_with_spare(&self.rewritten),
             wide: clone_with_spare(&self.wide),
             wide_ids: clone_with_spare(&self.wide_ids),
             wide_edge: self.wide_edge,
@@ -213,6 +221,8 @@ impl IncrementalStq {
             neighbours: Vec::new(),
             density: Vec::new(),
             peak: Vec::new(),
+            peak_ids: Vec::new(),
+            rewritten: Vec::new(),
             wide: Vec::new(),
             wide_ids: Vec::new(),
             wide_edge: f64::NAN,
@@ -239,6 +249,7 @@ impl IncrementalStq {
         self.neighbours.resize(n * kk, (0.0, 0));
         self.density.resize(n, 0.0);
         self.peak.resize(n, false);
+        self.rewritten.resize(n.div_ceil(64), 0);
         self.wide.resize(n, false);
         self.is_added.resize(n, false);
         self.is_removed.resize(n, false);
@@ -343,7 +354,7 @@ impl IncrementalStq {
         for &i in removed {
             self.wide[i as usize] = false;
         }
-        self.survivors.insert_many(added, &self.xyz);
+        let mut fresh = self.survivors.insert_fresh(added, &self.xyz);
         self.survivors.sort_cells();
         let n = self.survivors.len();
         let k = if n == 0 { 0 } else { self.params.k.min(n - 1) };
@@ -403,9 +414,11 @@ impl IncrementalStq {
                 .collect()
         } else {
             let (is_added, is_removed) = (&this.is_added, &this.is_removed);
-            let mut newcomers = PointGrid::new(edge);
-            newcomers.insert_many(added, &this.xyz);
-            newcomers.sort_cells();
+            // The newcomers in the survivor grid's cells (rebuilt if `tune_grid` changed them).
+            if fresh.cell_edge() != edge {
+                fresh = FreshPoints::new(edge, added, &this.xyz);
+            }
+            let newcomers = fresh;
             let old = this.k;
             let (cells, wide) = this.candidates(&newcomers, removed);
             // Survivor `e`'s list if it changes: re-queried when it is new or lost a
@@ -516,8 +529,11 @@ impl IncrementalStq {
         self.wide_edge = edge;
         if requery_all {
             self.update_peaks(&all);
+        } else if removed.is_empty() {
+            let ids = self.peaks_after_growth(written_rows);
+            self.update_peaks(&ids);
         } else {
-            self.update_peaks(&self.peaks_to_update(written_cells, written_rows, removed.is_empty()));
+            self.update_peaks(&self.peaks_to_update(written_cells));
         }
         all
     }
@@ -536,34 +552,61 @@ impl IncrementalStq {
         }
     }
 
-    /// The survivors whose peak flag can have changed, given the rows rewritten this step and
-    /// the cells that hold them (a density changes only when its row is rewritten). A rewritten
+    /// The survivors whose peak flag can have changed, given the cells that hold the rows
+    /// rewritten this step (a density changes only when its row is rewritten). A rewritten
     /// row's flag can change, and so can the flag of a survivor that lists a rewritten row. A
     /// survivor that is not wide has its K nearest within its cell and the 26 around it, so
     /// that needs one of those cells to hold a rewritten row; a wide one is always looked at.
-    ///
-    /// When nothing was removed (`grew`), every rewritten row merged newcomers in or is new:
-    /// a merge only brings neighbours closer, so no density fell (each of the K distances is
-    /// at most what it was, and the rounded sum and quotient are monotonic). A survivor whose
-    /// row stands and that was not a peak then has a neighbour at least as dense as before and
-    /// still denser than itself: only the rows and the standing peaks are looked at. May list a
-    /// survivor twice.
-    fn peaks_to_update(&self, written: Vec<Cell>, rows: Vec<u32>, grew: bool) -> Vec<u32> {
+    fn peaks_to_update(&self, written: Vec<Cell>) -> Vec<u32> {
         let near = cells_around(written);
         let grid = &self.survivors;
-        let peak = &self.peak;
         let mut ids: Vec<u32> = near
             .par_iter()
             .with_min_len(64)
-            .flat_map_iter(|c| {
-                grid.points_of_cell(c).iter().map(|e| e.index).filter(move |&i| !grew || peak[i as usize])
+            .flat_map_iter(|c| grid.points_of_cell(c).iter().map(|e| e.index))
+            .collect();
+        ids.extend_from_slice(&self.wide_ids);
+        ids
+    }
+
+    /// [`Self::peaks_to_update`] on a step that removed nothing: the rewritten `rows`, and the
+    /// standing peaks that list one of them.
+    ///
+    /// Every rewritten row then merged newcomers in or is new: a merge only brings neighbours
+    /// closer, so no density fell (each of the K distances is at most what it was, and the
+    /// rounded sum and quotient are monotonic). A survivor whose row stands and that was not a
+    /// peak still has a neighbour denser than itself (that neighbour's density did not fall);
+    /// a standing peak none of whose K nearest was rewritten compares the same densities as
+    /// before. So only the rows and the peaks that list one change, and finding those reads
+    /// Λ's rows and a bitmap of the rows, not the cells around them.
+    fn peaks_after_growth(&mut self, mut rows: Vec<u32>) -> Vec<u32> {
+        let bit = |i: u32| (i as usize / 64, 1u64 << (i % 64));
+        for &i in &rows {
+            let (w, b) = bit(i);
+            self.rewritten[w] |= b;
+        }
+        let (kk, k) = (self.params.k, self.k);
+        let (rewritten, neighbours) = (&self.rewritten, &self.neighbours);
+        let is_rewritten = |i: u32| {
+            let (w, b) = bit(i);
+            rewritten[w] & b != 0
+        };
+        let listing: Vec<u32> = self
+            .peak_ids
+            .par_iter()
+            .with_min_len(4096)
+            .copied()
+            .filter(|&i| {
+                let row = &neighbours[i as usize * kk..i as usize * kk + k];
+                !is_rewritten(i) && row.iter().any(|&(_, j)| is_rewritten(j))
             })
             .collect();
-        ids.extend(self.wide_ids.iter().copied().filter(|&i| !grew || peak[i as usize]));
-        if grew {
-            ids.extend(rows);
+        for &i in &rows {
+            let (w, _) = bit(i);
+            self.rewritten[w] = 0;
         }
-        ids
+        rows.extend(listing);
+        rows
     }
 
     /// The survivors whose K nearest this step's added (`newcomers`, a grid of the survivor
@@ -574,7 +617,7 @@ impl IncrementalStq {
     /// skipping it is exact; on a long episode most of B_t is skipped this way instead of
     /// being looked at point by point. Returned as the touched cells that hold survivors
     /// (ascending), and the wide survivors outside them. The cell sets are sorted vectors built in parallel, not hash sets.
-    fn candidates(&self, newcomers: &PointGrid, removed: &[u32]) -> (Vec<Cell>, Vec<u32>) {
+    fn candidates(&self, newcomers: &FreshPoints, removed: &[u32]) -> (Vec<Cell>, Vec<u32>) {
         let grid = &self.survivors;
         debug_assert_eq!(newcomers.cell_edge(), grid.cell_edge());
         // The newcomers' cells are the grid's keys already, each once: only the removed
@@ -616,7 +659,7 @@ impl IncrementalStq {
         &self,
         e: &Entry,
         kept: &[(f32, u32)],
-        newcomers: &PointGrid,
+        newcomers: &FreshPoints,
         near: Option<&Block>,
         scratch: &mut Scratch,
     ) -> bool {
@@ -730,21 +773,52 @@ impl IncrementalStq {
 
     /// Γ ∪ Λ over the current survivors.
     fn sample(&mut self, ids: &[u32]) -> StqResult {
+        self.peak_ids.clear();
         if self.occupied_voxels == 0 {
             return StqResult::default();
         }
         let mut dens = std::mem::take(&mut self.survivor_density);
         ids.par_iter().with_min_len(4096).map(|&i| self.density[i as usize]).collect_into_vec(&mut dens);
         let threshold = quantile(&dens, self.params.density_quantile);
-        let mut out = StqResult { searched: ids.len(), threshold, ..StqResult::default() };
-        for (&i, &d) in ids.iter().zip(&dens) {
-            let (dense, peak) = (d >= threshold, self.peak[i as usize]);
-            if dense || peak {
-                out.keep.push(i as usize);
-                out.density.push(d);
-                out.dense.push(dense);
-                out.peak.push(peak);
-            }
+        // In pieces of the survivors in parallel, joined in order: a pass over all of B_t's
+        // survivors, so not left to one thread.
+        const PIECE: usize = 1 << 16;
+        let flags = &self.peak;
+        let parts: Vec<(StqResult, Vec<u32>)> = ids
+            .par_chunks(PIECE)
+            .zip(dens.par_chunks(PIECE))
+            .map(|(ids, dens)| {
+                let (mut part, mut peaks) = (StqResult::default(), Vec::new());
+                for (&i, &d) in ids.iter().zip(dens) {
+                    let (dense, peak) = (d >= threshold, flags[i as usize]);
+                    if peak {
+                        peaks.push(i);
+                    }
+                    if dense || peak {
+                        part.keep.push(i as usize);
+                        part.density.push(d);
+                        part.dense.push(dense);
+                        part.peak.push(peak);
+                    }
+                }
+                (part, peaks)
+            })
+            .collect();
+        let kept = parts.iter().map(|p| p.0.keep.len()).sum();
+        let mut out = StqResult {
+            keep: Vec::with_capacity(kept),
+            density: Vec::with_capacity(kept),
+            dense: Vec::with_capacity(kept),
+            peak: Vec::with_capacity(kept),
+            searched: ids.len(),
+            threshold,
+        };
+        for (part, peaks) in parts {
+            out.keep.extend(part.keep);
+            out.density.extend(part.density);
+            out.dense.extend(part.dense);
+            out.peak.extend(part.peak);
+            self.peak_ids.extend(peaks);
         }
         self.survivor_density = dens;
         out
