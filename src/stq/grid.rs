@@ -136,7 +136,8 @@ impl PointGrid {
     }
 
     /// [`Self::insert_many`], also returning the points added as [`FreshPoints`] of this
-    /// grid's cells: both come from one sort.
+    /// grid's cells: both come from one sort, of all of `indices` at once (28 bytes a point
+    /// while it lasts: for one step's new survivors, not for a rebuild over B_t).
     pub fn insert_fresh(&mut self, indices: &[u32], points: &[[f32; 3]]) -> FreshPoints {
         debug_assert!(indices.windows(2).all(|w| w[0] < w[1]), "indices ascending");
         let keyed = keyed_by_cell(self.cell, indices, points);
@@ -157,8 +158,9 @@ impl PointGrid {
     }
 
     /// Restores every cell's x order after inserts (only the cells inserted into are sorted).
-    /// The stable sort finds the sorted run a cell already holds, so it sorts only the
-    /// appended tail and merges: linear in the cell, not n log n.
+    /// The stable sort finds the sorted run a cell already holds and the appended one
+    /// ([`Self::insert_many`] appends runs sorted by x), so it merges the two: linear in the
+    /// cell, not n log n.
     pub fn sort_cells(&mut self) {
         let by_x = |list: &mut Vec<Entry>| list.sort_by(|a, b| a.p[0].total_cmp(&b.p[0]));
         if self.unsorted.len() * 8 < self.cells.len() {
@@ -883,12 +885,10 @@ mod tests {
         }
     }
 
-    /// `insert_many` leaves every cell as one-by-one inserts in index order do: same points,
-    /// same order (equal x included), over pieces and into cells that already hold points.
     /// The fresh points `insert_fresh` returns, and those `FreshPoints::new` builds, are the
     /// grid of the added points alone: the same cells, each in the same order, by cell lookup,
     /// by block and by box walk (a box smaller and one larger than the map); the grid they
-    /// were added to ends as `insert_many` leaves it.
+    /// were added to ends as one-by-one inserts leave it.
     #[test]
     fn fresh_points_are_the_grid_of_the_points_added() {
         let mut rng = ChaCha8Rng::seed_from_u64(23);
@@ -902,7 +902,9 @@ mod tests {
         let mut want_grid = grid.clone();
         let fresh = grid.insert_fresh(&new, &points);
         grid.sort_cells();
-        want_grid.insert_many(&new, &points);
+        for &i in &new {
+            want_grid.insert(i, &points[i as usize]);
+        }
         want_grid.sort_cells();
         let mut alone = PointGrid::new(0.05);
         alone.insert_many(&new, &points);
@@ -921,39 +923,40 @@ mod tests {
                 }
             }
             for (lo, hi) in [([1, 2, 0], [3, 4, 2]), ([-100, -100, -100], [100, 100, 100])] {
-                let walk = |any: &dyn Fn(&mut dyn FnMut(&[Entry]) -> bool)| {
-                    let mut seen = Vec::new();
-                    any(&mut |list| {
-                        seen.extend(ids(list));
-                        false
-                    });
-                    seen.sort_unstable();
-                    seen
-                };
-                let got = walk(&|f| {
-                    built.any_in_box(lo, hi, f);
+                let (mut got, mut want) = (Vec::new(), Vec::new());
+                built.any_in_box(lo, hi, |list| {
+                    got.extend(ids(list));
+                    false
                 });
-                let want = walk(&|f| {
-                    alone.any_in_box(lo, hi, f);
+                alone.any_in_box(lo, hi, |list| {
+                    want.extend(ids(list));
+                    false
                 });
+                got.sort_unstable();
+                want.sort_unstable();
                 assert!(!want.is_empty());
                 assert_eq!(got, want, "box {lo:?}..={hi:?}");
             }
         }
     }
 
+    /// `insert_many` leaves every cell as one-by-one inserts in index order do: same points,
+    /// same order (equal x included), over pieces, into cells that already hold points, and
+    /// into a few cells of a large grid (the other way `sort_cells` takes).
     #[test]
     fn insert_many_orders_cells_as_single_inserts() {
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         // Few distinct x values, so equal x within a cell is common; over 2²⁰ points in the
         // first batch, so it is inserted in two pieces.
-        let points: Vec<[f32; 3]> = (0..(3 << 20) / 2 + 3000)
+        let mut points: Vec<[f32; 3]> = (0..(3 << 20) / 2 + 3000)
             .map(|_| [rng.random_range(0..40) as f32 * 0.01, rng.random_range(0.0..0.3), rng.random_range(0.0..0.3)])
             .collect();
         let (first, second): (Vec<u32>, Vec<u32>) = (0..points.len() as u32).partition(|i| i % 3 != 0);
+        let third: Vec<u32> = (points.len() as u32..points.len() as u32 + 12).collect();
+        points.extend((0..12).map(|j| [[0.01, 0.26][j % 2], 0.02 + 0.001 * (j / 4) as f32, 0.2]));
         let mut one = PointGrid::new(0.05);
         let mut many = PointGrid::new(0.05);
-        for ids in [&first, &second] {
+        for ids in [&first, &second, &third] {
             for &i in ids.iter() {
                 one.insert(i, &points[i as usize]);
             }

@@ -11,16 +11,18 @@
 //!   occupied state flipped;
 //! - the K nearest survivors of a point change only if one of them was removed (then it is
 //!   re-queried, like the new survivors) or a new survivor is closer than its K-th
-//!   neighbour (then the newcomers, found in a grid of this step's new survivors, are
-//!   merged into its list); only survivors in grid cells next to a change, and the few
+//!   neighbour (then the newcomers, listed by survivor-grid cell from the sort that inserts
+//!   them, are merged into its list); only survivors in grid cells next to a change, and the few
 //!   whose K-th ball is wider than a cell (kept as a list while rows are written, not found
 //!   by a pass over B_t), are looked at, and their lists are rewritten in place;
 //! - a peak flag (K density lookups) changes only where a list or a density changed: it is
 //!   kept per point and recomputed for the rewritten rows and the standing peaks that list
-//!   one when the step removed nothing (no density fell), else for the survivors in and next
-//!   to the cells whose rows were rewritten, and for the wide ones;
-//! - the Γ quantile (a parallel histogram, then one select in a bin) is recomputed over all
-//!   survivors every step: a linear pass, cheap next to the neighbour queries.
+//!   one when the step removed nothing (no density fell; finding those reads the rows of the
+//!   last step's Λ, so it grows with Λ), else for the survivors in and next to the cells
+//!   whose rows were rewritten, and for the wide ones;
+//! - the Γ quantile (a parallel histogram, then one select in a bin) and the output are
+//!   recomputed over all survivors every step: linear passes, cheap next to the neighbour
+//!   queries.
 //!
 //! [`search_then_query`]: super::search_then_query
 
@@ -45,12 +47,12 @@ struct Scratch {
     cursors: SlabCursors,
     /// (survivor, now wide) for each wide flag that changes.
     flips: Vec<(u32, bool)>,
-    /// The survivors whose rows were rewritten.
+    /// The survivors whose rows were rewritten (on a step that removed nothing).
     rows: Vec<u32>,
 }
 
-/// What one task of the neighbour update reports: its wide flags that changed, the rows it
-/// rewrote and the cells holding them.
+/// What one task of the neighbour update reports: its wide flags that changed, and the rows
+/// it rewrote (on a step that removed nothing) or the cells holding them (on one that did).
 #[derive(Default)]
 struct Rewrites {
     flips: Vec<(u32, bool)>,
@@ -354,15 +356,21 @@ impl IncrementalStq {
         for &i in removed {
             self.wide[i as usize] = false;
         }
-        let mut fresh = self.survivors.insert_fresh(added, &self.xyz);
-        self.survivors.sort_cells();
-        let n = self.survivors.len();
+        let n = self.survivors.len() + added.len();
         let k = if n == 0 { 0 } else { self.params.k.min(n - 1) };
+        let requery_all = k != self.k;
+        // The newcomers by survivor-grid cell, for the merges; a full re-query needs none.
+        let mut fresh = if requery_all {
+            self.survivors.insert_many(added, &self.xyz);
+            None
+        } else {
+            Some(self.survivors.insert_fresh(added, &self.xyz))
+        };
+        self.survivors.sort_cells();
         let mut all = std::mem::take(&mut self.survivor_list);
         self.survivor_ids(&mut all);
         self.tune_grid(&all, k);
         let edge = self.survivors.cell_edge();
-        let requery_all = k != self.k;
         let changes = !added.is_empty() || !removed.is_empty();
         if !requery_all && !changes {
             return all;
@@ -414,11 +422,14 @@ impl IncrementalStq {
                 .collect()
         } else {
             let (is_added, is_removed) = (&this.is_added, &this.is_removed);
-            // The newcomers in the survivor grid's cells (rebuilt if `tune_grid` changed them).
-            if fresh.cell_edge() != edge {
-                fresh = FreshPoints::new(edge, added, &this.xyz);
-            }
-            let newcomers = fresh;
+            // The peak recheck after a step that removed nothing needs the rewritten rows,
+            // after one that did the cells holding them (`peaks_after_growth`, `peaks_to_update`).
+            let grew = removed.is_empty();
+            // Rebuilt in the survivor grid's cells if `tune_grid` changed them.
+            let newcomers = match fresh.take() {
+                Some(fresh) if fresh.cell_edge() == edge => fresh,
+                _ => FreshPoints::new(edge, added, &this.xyz),
+            };
             let old = this.k;
             let (cells, wide) = this.candidates(&newcomers, removed);
             // Survivor `e`'s list if it changes: re-queried when it is new or lost a
@@ -437,7 +448,9 @@ impl IncrementalStq {
                         None => grid.nearest(&this.xyz, e.index, k),
                     };
                     write(e.index, &nb, &mut scratch.flips);
-                    scratch.rows.push(e.index);
+                    if grew {
+                        scratch.rows.push(e.index);
+                    }
                     true
                 } else if this.find_newcomers(
                     e,
@@ -453,7 +466,9 @@ impl IncrementalStq {
                     let density = density_of(row);
                     unsafe { slots.set_density(i, density) };
                     note_wide(e.index, row, &mut scratch.flips);
-                    scratch.rows.push(e.index);
+                    if grew {
+                        scratch.rows.push(e.index);
+                    }
                     true
                 } else {
                     false
@@ -485,7 +500,7 @@ impl IncrementalStq {
                     Rewrites {
                         flips: scratch.flips,
                         rows: scratch.rows,
-                        cells: if wrote { vec![*c] } else { Vec::new() },
+                        cells: if wrote && !grew { vec![*c] } else { Vec::new() },
                     }
                 })
                 .collect();
@@ -494,7 +509,7 @@ impl IncrementalStq {
                 let mut cells = Vec::new();
                 for &i in chunk {
                     let e = Entry { index: i, p: this.xyz[i as usize] };
-                    if update(&e, None, &mut scratch) {
+                    if update(&e, None, &mut scratch) && !grew {
                         cells.push(grid.cell_of(&e.p));
                     }
                 }
@@ -552,8 +567,9 @@ impl IncrementalStq {
         }
     }
 
-    /// The survivors whose peak flag can have changed, given the cells that hold the rows
-    /// rewritten this step (a density changes only when its row is rewritten). A rewritten
+    /// The survivors whose peak flag can have changed on a step that removed survivors (so a
+    /// density may have fallen), given the cells that hold the rows rewritten this step (a
+    /// density changes only when its row is rewritten). A rewritten
     /// row's flag can change, and so can the flag of a survivor that lists a rewritten row. A
     /// survivor that is not wide has its K nearest within its cell and the 26 around it, so
     /// that needs one of those cells to hold a rewritten row; a wide one is always looked at.
@@ -580,6 +596,7 @@ impl IncrementalStq {
     /// before. So only the rows and the peaks that list one change, and finding those reads
     /// Λ's rows and a bitmap of the rows, not the cells around them.
     fn peaks_after_growth(&mut self, mut rows: Vec<u32>) -> Vec<u32> {
+        debug_assert!(self.rewritten.iter().all(|&w| w == 0), "the bitmap is cleared after each step");
         let bit = |i: u32| (i as usize / 64, 1u64 << (i % 64));
         for &i in &rows {
             let (w, b) = bit(i);
@@ -771,10 +788,12 @@ impl IncrementalStq {
         });
     }
 
-    /// Γ ∪ Λ over the current survivors.
+    /// Γ ∪ Λ over the current survivors; also lists Λ in `peak_ids` for the next step.
     fn sample(&mut self, ids: &[u32]) -> StqResult {
         self.peak_ids.clear();
         if self.occupied_voxels == 0 {
+            // Eq. 4 needs an occupied voxel nearby: there are no survivors, so no Λ to keep.
+            debug_assert!(ids.is_empty());
             return StqResult::default();
         }
         let mut dens = std::mem::take(&mut self.survivor_density);
