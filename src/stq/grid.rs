@@ -313,16 +313,7 @@ impl PointGrid {
     /// The points of the 27 cells around `centre`, looked up once for every query from it.
     pub fn block(&self, centre: Cell) -> Block<'_> {
         self.assert_sorted();
-        let mut cells: [&[Entry]; 27] = [&[]; 27];
-        for (slot, cell) in cells.iter_mut().enumerate() {
-            let d = slot_offset(slot);
-            *cell = self.points_of_cell(&[centre[0] + d[0], centre[1] + d[1], centre[2] + d[2]]);
-        }
-        // The 27 lists lie scattered over the heap: request them all before the first scan.
-        for cell in &cells {
-            prefetch(cell);
-        }
-        Block { centre, cells }
+        Block::around(centre, |c| self.points_of_cell(c))
     }
 
     /// [`Self::nearest`] for a point of `block`'s centre cell from the block alone, or None
@@ -466,15 +457,7 @@ impl FreshPoints {
 
     /// As [`PointGrid::block`].
     pub fn block(&self, centre: Cell) -> Block<'_> {
-        let mut cells: [&[Entry]; 27] = [&[]; 27];
-        for (slot, cell) in cells.iter_mut().enumerate() {
-            let d = slot_offset(slot);
-            *cell = self.points_of_cell(&[centre[0] + d[0], centre[1] + d[1], centre[2] + d[2]]);
-        }
-        for cell in &cells {
-            prefetch(cell);
-        }
-        Block { centre, cells }
+        Block::around(centre, |c| self.points_of_cell(c))
     }
 }
 
@@ -485,6 +468,20 @@ pub struct Block<'a> {
 }
 
 impl<'a> Block<'a> {
+    /// The 27 cells around `centre`, each looked up by `points_of_cell`.
+    fn around(centre: Cell, points_of_cell: impl Fn(&Cell) -> &'a [Entry]) -> Self {
+        let mut cells: [&[Entry]; 27] = [&[]; 27];
+        for (slot, cell) in cells.iter_mut().enumerate() {
+            let d = slot_offset(slot);
+            *cell = points_of_cell(&[centre[0] + d[0], centre[1] + d[1], centre[2] + d[2]]);
+        }
+        // The 27 lists lie scattered over the heap: request them all before the first scan.
+        for cell in &cells {
+            prefetch(cell);
+        }
+        Block { centre, cells }
+    }
+
     /// The points of the centre cell.
     pub fn own(&self) -> &'a [Entry] {
         self.cells[13]
