@@ -3,7 +3,8 @@
 //! B_t ∩ radius (the baseline), same run, same points. Run with `make bench`; results go
 //! to BENCHMARKS.md. `STQ_BENCH_REPEATS` sets the repeats (default 3; medians printed),
 //! `STQ_BENCH_SCRATCH_REPEATS` those of the from-scratch baseline (default the same).
-//! `STQ_BENCH_INTERLEAVED=N` also times step 1 and step 15 alternately, N pairs.
+//! `STQ_BENCH_INTERLEAVED=N` also times step 1 and step 15 alternately, N pairs (wall clock,
+//! and the process's CPU time, which the VM's other guests do not inflate).
 //! For profiling one step alone: `STQ_PERF_CTL=FIFO` (a `perf record --control fifo:FIFO -D -1`
 //! control fifo) runs steps 1 to `STQ_PERF_STEP`−1 (default 15), then `STQ_PERF_N` (default 4)
 //! copies of step `STQ_PERF_STEP`, sampling enabled around each alone, and exits.
@@ -16,6 +17,17 @@ use unitedvln::pipeline::PipelineConfig;
 use unitedvln::stq::{search_then_query, within_radius, IncrementalStq, StqParams};
 
 const STEPS: usize = 15;
+
+/// CPU seconds (user + system, all threads) this process has used: unlike the wall clock, not
+/// counting time the VM's cores spent on other guests or waiting.
+fn cpu_seconds() -> f64 {
+    // SAFETY: getrusage fills the struct it is given and reads nothing else.
+    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+    let rc = unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut usage) };
+    assert_eq!(rc, 0, "getrusage");
+    let seconds = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    seconds(usage.ru_utime) + seconds(usage.ru_stime)
+}
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
@@ -88,16 +100,19 @@ fn main() {
     if interleaved > 0 {
         let before_last = state_after(params, &steps[..STEPS - 1]);
         let (mut first, mut last) = (Vec::new(), Vec::new());
+        let (mut first_cpu, mut last_cpu) = (Vec::new(), Vec::new());
         for _ in 0..interleaved {
             let mut inc = IncrementalStq::new(params);
-            let start = Instant::now();
+            let (start, cpu) = (Instant::now(), cpu_seconds());
             inc.step(&steps[0].1, steps[0].0);
             first.push(start.elapsed().as_secs_f64());
+            first_cpu.push(cpu_seconds() - cpu);
             drop(inc);
             let mut inc = before_last.clone();
-            let start = Instant::now();
+            let (start, cpu) = (Instant::now(), cpu_seconds());
             inc.step(&steps[STEPS - 1].1, steps[STEPS - 1].0);
             last.push(start.elapsed().as_secs_f64());
+            last_cpu.push(cpu_seconds() - cpu);
         }
         let min = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
         let (fm, lm) = (min(&first), min(&last));
@@ -112,6 +127,13 @@ fn main() {
             lm / fm,
             listed.join(" "),
             median(ratios)
+        );
+        let cpu_ratios: Vec<f64> = first_cpu.iter().zip(&last_cpu).map(|(f, l)| l / f).collect();
+        let (f, l) = (median(first_cpu), median(last_cpu));
+        println!(
+            "interleaved CPU (user + system, both threads): medians step 1 {f:.3} s, step 15 {l:.3} s, {:.2}x; pair median {:.2}x",
+            l / f,
+            median(cpu_ratios)
         );
     }
     // From scratch is measured at steps 1, 6 and 15 (Σ_t |B_t| over every step would take
