@@ -440,7 +440,11 @@ impl FreshPoints {
 
     /// The fresh points of one cell, ascending by x (empty when it holds none).
     pub fn points_of_cell(&self, cell: &Cell) -> &[Entry] {
-        self.ranges.get(cell).map_or(&[], |&(a, b)| &self.entries[a as usize..b as usize])
+        self.ranges.get(cell).map_or(&[], |r| self.range(r))
+    }
+
+    fn range(&self, &(start, end): &(u32, u32)) -> &[Entry] {
+        &self.entries[start as usize..end as usize]
     }
 
     /// The range of cells a closed ball of `radius` around `p` can touch, inclusive (as the
@@ -451,8 +455,8 @@ impl FreshPoints {
 
     /// As [`PointGrid::any_in_box`].
     pub fn any_in_box(&self, lo: Cell, hi: Cell, f: impl FnMut(&[Entry]) -> bool) -> bool {
-        let all = self.ranges.iter().map(|(c, &(a, b))| (c, &self.entries[a as usize..b as usize]));
-        any_in_box(lo, hi, all, |c| Some(self.points_of_cell(c)).filter(|l| !l.is_empty()), f)
+        let all = self.ranges.iter().map(|(c, r)| (c, self.range(r)));
+        any_in_box(lo, hi, all, |c| self.ranges.get(c).map(|r| self.range(r)), f)
     }
 
     /// As [`PointGrid::block`].

@@ -359,8 +359,11 @@ impl IncrementalStq {
         let n = self.survivors.len() + added.len();
         let k = if n == 0 { 0 } else { self.params.k.min(n - 1) };
         let requery_all = k != self.k;
+        // The peak recheck after a step that removed nothing needs the rewritten rows, after
+        // one that did the cells holding them (`peaks_after_growth`, `peaks_to_update`).
+        let grew = removed.is_empty();
         // The newcomers by survivor-grid cell, for the merges; a full re-query needs none.
-        let mut fresh = if requery_all {
+        let fresh = if requery_all {
             self.survivors.insert_many(added, &self.xyz);
             None
         } else {
@@ -422,11 +425,8 @@ impl IncrementalStq {
                 .collect()
         } else {
             let (is_added, is_removed) = (&this.is_added, &this.is_removed);
-            // The peak recheck after a step that removed nothing needs the rewritten rows,
-            // after one that did the cells holding them (`peaks_after_growth`, `peaks_to_update`).
-            let grew = removed.is_empty();
             // Rebuilt in the survivor grid's cells if `tune_grid` changed them.
-            let newcomers = match fresh.take() {
+            let newcomers = match fresh {
                 Some(fresh) if fresh.cell_edge() == edge => fresh,
                 _ => FreshPoints::new(edge, added, &this.xyz),
             };
@@ -544,7 +544,7 @@ impl IncrementalStq {
         self.wide_edge = edge;
         if requery_all {
             self.update_peaks(&all);
-        } else if removed.is_empty() {
+        } else if grew {
             let ids = self.peaks_after_growth(written_rows);
             self.update_peaks(&ids);
         } else {
@@ -569,10 +569,10 @@ impl IncrementalStq {
 
     /// The survivors whose peak flag can have changed on a step that removed survivors (so a
     /// density may have fallen), given the cells that hold the rows rewritten this step (a
-    /// density changes only when its row is rewritten). A rewritten
-    /// row's flag can change, and so can the flag of a survivor that lists a rewritten row. A
-    /// survivor that is not wide has its K nearest within its cell and the 26 around it, so
-    /// that needs one of those cells to hold a rewritten row; a wide one is always looked at.
+    /// density changes only when its row is rewritten). A rewritten row's flag can change, and
+    /// so can the flag of a survivor that lists a rewritten row. A survivor that is not wide
+    /// has its K nearest within its cell and the 26 around it, so that needs one of those
+    /// cells to hold a rewritten row; a wide one is always looked at.
     fn peaks_to_update(&self, written: Vec<Cell>) -> Vec<u32> {
         let near = cells_around(written);
         let grid = &self.survivors;
@@ -626,8 +626,8 @@ impl IncrementalStq {
         rows
     }
 
-    /// The survivors whose K nearest this step's added (`newcomers`, a grid of the survivor
-    /// grid's edge) and removed survivors can change:
+    /// The survivors whose K nearest this step's added (`newcomers`, in the survivor grid's
+    /// cells) and removed survivors can change:
     /// those in a survivor-grid cell at or next to a cell that holds an added or removed
     /// point, and those whose K-th ball reaches further than one cell edge. Any other
     /// survivor's ball lies within its cell and the 26 around it, where nothing changed, so
