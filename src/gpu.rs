@@ -70,11 +70,78 @@ pub struct OpenedDevice {
     pub limits: wgpu::Limits,
 }
 
+/// Turns off Mesa's Vulkan device-select layer on a machine with no desktop session
+/// (`XDG_RUNTIME_DIR` unset: a cluster node, a container, CI), unless the user steers it
+/// (`NODEVICE_SELECT`, `MESA_VK_DEVICE_SELECT`, `DRI_PRIME`). There the layer looks for a
+/// Wayland display to find the GPU driving it, finds none, and libwayland prints
+/// "error: XDG_RUNTIME_DIR is invalid or not set in the environment." twice each time an
+/// adapter is looked for: alarming, and it changes nothing (with no display it keeps the
+/// drivers' order, and [`open_device`] ranks adapters itself). The binary calls this first
+/// thing, before any thread starts (changing the environment is only safe then).
+pub fn quiet_headless_vulkan() {
+    let steered = ["XDG_RUNTIME_DIR", "NODEVICE_SELECT", "MESA_VK_DEVICE_SELECT", "DRI_PRIME"]
+        .iter()
+        .any(|k| std::env::var_os(k).is_some());
+    if !steered {
+        std::env::set_var("NODEVICE_SELECT", "1");
+    }
+}
+
+/// Logs `message` (at info) the first time this process is given it: each stage and shard
+/// of a run asks for a device, and where it computes is worth saying once, not every time.
+pub fn say_once(message: String) {
+    static SAID: std::sync::Mutex<Vec<String>> = std::sync::Mutex::new(Vec::new());
+    let mut said = SAID.lock().unwrap_or_else(|e| e.into_inner());
+    if !said.contains(&message) {
+        tracing::info!("{message}");
+        said.push(message);
+    }
+}
+
+/// Why no adapter is to be opened, for a process environment and software choice already
+/// looked at: the answer does not change while the environment does not, and each look
+/// creates a Vulkan instance (tens of milliseconds), once per stage and shard of a run.
+type Refusal = ((bool, Vec<(std::ffi::OsString, std::ffi::OsString)>), String);
+
 /// Opens the adapter that `WGPU_ADAPTER_NAME` names (a substring of its name), or else the
 /// first of discrete, integrated, virtual, other, CPU adapters; backends follow
 /// `WGPU_BACKEND`. With `allow_software = false`, a CPU adapter (lavapipe, SwiftShader) is
-/// refused unless `WGPU_ADAPTER_NAME` asked for it.
+/// refused unless `WGPU_ADAPTER_NAME` asked for it. A refusal (no adapter, none of that
+/// name, software only) is remembered for the same environment, so asking again does not
+/// look again.
 pub fn open_device(label: &str, allow_software: bool) -> Result<OpenedDevice> {
+    static REFUSED: std::sync::Mutex<Vec<Refusal>> = std::sync::Mutex::new(Vec::new());
+    let key = (allow_software, std::env::vars_os().collect::<Vec<_>>());
+    if let Some((_, why)) = REFUSED.lock().unwrap_or_else(|e| e.into_inner()).iter().find(|(k, _)| *k == key) {
+        bail!("{why}");
+    }
+    let adapter = match choose_adapter(allow_software) {
+        Ok(a) => a,
+        Err(e) => {
+            REFUSED.lock().unwrap_or_else(|e| e.into_inner()).push((key, format!("{e:#}")));
+            return Err(e);
+        }
+    };
+    let info = adapter.get_info();
+    let limits = adapter.limits();
+    let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+        label: Some(label),
+        required_features: wgpu::Features::empty(),
+        required_limits: limits.clone(),
+        experimental_features: wgpu::ExperimentalFeatures::disabled(),
+        memory_hints: wgpu::MemoryHints::Performance,
+        trace: wgpu::Trace::Off,
+    }))
+    .with_context(|| format!("opening GPU adapter {}", info.name))?;
+    // Errors that are not caught by an error scope are bugs: keep them loud.
+    device.on_uncaptured_error(std::sync::Arc::new(|e: wgpu::Error| {
+        tracing::error!("wgpu: {e}");
+    }));
+    Ok(OpenedDevice { device, queue, adapter: AdapterDescription::of(&info), limits })
+}
+
+/// The adapter [`open_device`] opens, or why there is none.
+fn choose_adapter(allow_software: bool) -> Result<wgpu::Adapter> {
     let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
     let all = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
     if all.is_empty() {
@@ -116,22 +183,7 @@ pub fn open_device(label: &str, allow_software: bool) -> Result<OpenedDevice> {
             first
         }
     };
-    let info = adapter.get_info();
-    let limits = adapter.limits();
-    let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
-        label: Some(label),
-        required_features: wgpu::Features::empty(),
-        required_limits: limits.clone(),
-        experimental_features: wgpu::ExperimentalFeatures::disabled(),
-        memory_hints: wgpu::MemoryHints::Performance,
-        trace: wgpu::Trace::Off,
-    }))
-    .with_context(|| format!("opening GPU adapter {}", info.name))?;
-    // Errors that are not caught by an error scope are bugs: keep them loud.
-    device.on_uncaptured_error(std::sync::Arc::new(|e: wgpu::Error| {
-        tracing::error!("wgpu: {e}");
-    }));
-    Ok(OpenedDevice { device, queue, adapter: AdapterDescription::of(&info), limits })
+    Ok(adapter)
 }
 
 /// One WGSL entry point of `source`; shader errors are returned, not panicked on.

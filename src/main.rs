@@ -712,6 +712,7 @@ fn fix_allocator_threshold() {
 
 fn main() -> ExitCode {
     fix_allocator_threshold();
+    unitedvln::gpu::quiet_headless_vulkan();
     let cli = Cli::parse();
     init_logging();
     if let Err(e) = unitedvln::dataset::temporary::exit_on_signals() {

@@ -320,7 +320,7 @@ impl ClipVision {
             DeviceChoice::Auto => match open_device("unitedvln clip", false) {
                 Ok(d) => Some(d),
                 Err(e) => {
-                    tracing::info!("encoding on the CPU: {e:#}");
+                    crate::gpu::say_once(format!("encoding on the CPU: {e:#}"));
                     None
                 }
             },
@@ -330,7 +330,7 @@ impl ClipVision {
             let Tower::Fused(cpu) = enc.tower else { unreachable!("load_with(Fused) gives the fused tower") };
             let gpu = super::gpu_tower::GpuTower::new(cpu, config, opened)?;
             let a = gpu.adapter();
-            tracing::info!("encoding on GPU adapter {} ({}, {})", a.name, a.backend, a.driver);
+            crate::gpu::say_once(format!("encoding on GPU adapter {} ({}, {})", a.name, a.backend, a.driver));
             enc.tower = Tower::Gpu(Box::new(gpu));
         }
         Ok(enc)

@@ -20,7 +20,7 @@ impl Splatter {
             DeviceChoice::Auto => match GpuSplatter::open(options, false) {
                 Ok(g) => Splatter::gpu(g),
                 Err(e) => {
-                    tracing::info!("splatting on the CPU: {e:#}");
+                    crate::gpu::say_once(format!("splatting on the CPU: {e:#}"));
                     Splatter::Cpu
                 }
             },
@@ -29,7 +29,7 @@ impl Splatter {
 
     fn gpu(g: GpuSplatter) -> Splatter {
         let a = g.adapter();
-        tracing::info!("splatting on GPU adapter {} ({}, {})", a.name, a.backend, a.driver);
+        crate::gpu::say_once(format!("splatting on GPU adapter {} ({}, {})", a.name, a.backend, a.driver));
         Splatter::Gpu(Box::new(g))
     }
 
