@@ -105,14 +105,15 @@ fn splat_renders_a_recorded_step_from_a_dataset_directory() {
 }
 
 /// A run says where it computes once, not once for each stage and shard that asks for a
-/// device, and on a machine with no desktop session (no `XDG_RUNTIME_DIR`: a cluster node, CI)
-/// Mesa's device-select layer prints no "error: XDG_RUNTIME_DIR is invalid" lines.
+/// device ("1 row", not "1 rows"), and on a machine with no desktop session (no
+/// `XDG_RUNTIME_DIR`: a cluster node, CI) Mesa's device-select layer prints no
+/// "error: XDG_RUNTIME_DIR is invalid" lines.
 #[test]
 fn a_run_says_where_it_computes_once() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = include_str!("../data_samples/tiny_fuse.toml")
-        .replace("shards = 1", "shards = 2")
-        .replace("episodes_per_scene = 1", "episodes_per_scene = 2");
+        .replace("shards = 1", "shards = 3")
+        .replace("scenes = 1", "scenes = 2");
     let p = common::write_pipeline(dir.path(), "tiny_fuse.toml", &cfg);
     let out = dir.path().join("out");
     let mut run = std::process::Command::new(env!("CARGO_BIN_EXE_unitedvln"));
@@ -122,7 +123,9 @@ fn a_run_says_where_it_computes_once() {
     }
     let err = common::ok(&run.output().unwrap());
     assert!(!err.contains("XDG_RUNTIME_DIR"), "{err}");
-    // encode, targets and fuse load the encoder, render and fuse open a splatter: two shards each.
+    // Two houses of one episode each over three shards: shards 0 and 2 get one, said as such.
+    assert!(err.contains("episodes/part-00000-of-00003.parquet (1 row, ") && !err.contains(" 1 rows"), "{err}");
+    // encode, targets and fuse load the encoder, render and fuse open a splatter: three shards each.
     for what in ["encoding on ", "splatting on "] {
         let said = err.lines().filter(|l| l.contains(what)).count();
         assert_eq!(said, 1, "'{what}…' once a run, said {said} times:\n{err}");
