@@ -75,9 +75,11 @@ pub struct OpenedDevice {
 /// (`NODEVICE_SELECT`, `MESA_VK_DEVICE_SELECT`, `DRI_PRIME`). There the layer looks for a
 /// Wayland display to find the GPU driving it, finds none, and libwayland prints
 /// "error: XDG_RUNTIME_DIR is invalid or not set in the environment." twice each time an
-/// adapter is looked for: alarming, and it changes nothing (with no display it keeps the
-/// drivers' order, and [`open_device`] ranks adapters itself). The binary calls this first
-/// thing, before any thread starts (changing the environment is only safe then).
+/// adapter is looked for: alarming, and the layer does little there (with no display it can
+/// only move the boot VGA device first, which matters between two GPUs of the same kind;
+/// [`open_device`] ranks adapters by kind itself, and `WGPU_ADAPTER_NAME` picks one). The
+/// binary calls this first thing, before any thread starts (changing the environment is
+/// only safe then).
 pub fn quiet_headless_vulkan() {
     let steered = ["XDG_RUNTIME_DIR", "NODEVICE_SELECT", "MESA_VK_DEVICE_SELECT", "DRI_PRIME"]
         .iter()
