@@ -8,7 +8,7 @@ use anyhow::{bail, Context, Result};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 
 use crate::dataset::{self, schema::type_name};
-use crate::pipeline::integrity::Completeness;
+use crate::pipeline::integrity::{plural, Completeness};
 use crate::pipeline::manifest::Manifest;
 
 /// The Parquet parts of a dataset directory, sorted by name.
@@ -195,7 +195,14 @@ fn inspect_dataset(dir: &Path) -> Result<String> {
             schema_text = schema;
         }
     }
-    writeln!(out, "  total: {} parts, {rows} rows, {:.2} MiB", parts.len(), bytes as f64 / (1 << 20) as f64)?;
+    writeln!(
+        out,
+        "  total: {} part{}, {rows} row{}, {:.2} MiB",
+        parts.len(),
+        plural(parts.len() as u64),
+        plural(rows),
+        bytes as f64 / (1 << 20) as f64
+    )?;
     if let Some(m) = &manifest {
         let mut stats = std::collections::BTreeMap::<String, u64>::new();
         for e in m.parts.values() {

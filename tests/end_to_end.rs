@@ -159,6 +159,7 @@ fn inspect_reports_rows_and_schema() {
     common::ok(&out);
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(text.contains("part-00000-of-00001.parquet") && text.contains("schema v1 ok"), "{text}");
+    assert!(text.contains("total: 1 part, ") && !text.contains("1 parts"), "{text}");
     let m = Manifest::read(&o.join("trajectories")).unwrap().unwrap();
     assert!(text.contains(&format!(" {} ", m.part(0, 1).unwrap().info.rows)), "{text}");
     assert!(text.contains("candidates"));

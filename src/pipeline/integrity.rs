@@ -129,9 +129,14 @@ impl Completeness {
     pub fn describe(&self) -> String {
         let total = self.shards as usize;
         let mut s = if self.is_complete() {
-            format!("complete ({total} of {total} parts)")
+            format!("complete ({total} of {total} part{})", plural(total as u64))
         } else {
-            format!("INCOMPLETE: {} of {total} parts missing ({})", self.missing.len(), abbreviate(&self.missing, 6))
+            format!(
+                "INCOMPLETE: {} of {total} part{} missing ({})",
+                self.missing.len(),
+                plural(total as u64),
+                abbreviate(&self.missing, 6)
+            )
         };
         if !self.unlisted.is_empty() {
             let _ = write!(
@@ -258,9 +263,10 @@ pub fn verify(path: &Path, only: &[String]) -> Result<(String, bool)> {
         if c.problems.is_empty() {
             writeln!(
                 out,
-                "{}: ok ({} parts, {:.1} MiB, sizes and sha256 match)",
+                "{}: ok ({} part{}, {:.1} MiB, sizes and sha256 match)",
                 c.dataset,
                 c.parts_checked,
+                plural(c.parts_checked as u64),
                 mib(c.bytes_checked)
             )?;
         } else {
@@ -281,16 +287,17 @@ pub fn verify(path: &Path, only: &[String]) -> Result<(String, bool)> {
         writeln!(
             out,
             "verified {total} dataset{}, {:.1} MiB: all parts match their manifests",
-            plural(total),
+            plural(total as u64),
             mib(bytes)
         )?;
     } else {
-        writeln!(out, "{bad} of {total} dataset{} damaged or incomplete", plural(total))?;
+        writeln!(out, "{bad} of {total} dataset{} damaged or incomplete", plural(total as u64))?;
     }
     Ok((out, bad == 0))
 }
 
-fn plural(n: usize) -> &'static str {
+/// "s" for a count other than one, for the nouns of messages ("1 part", "2 parts").
+pub(crate) fn plural(n: u64) -> &'static str {
     if n == 1 {
         ""
     } else {

@@ -313,10 +313,10 @@ fn run_stage_unchecked(
         let out =
             stage.run_shard(&ctx).with_context(|| format!("stage {} shard {shard}/{shards}", stage.name().as_str()))?;
         tracing::info!(
-            "{label}: wrote {} ({} {}, {:.1} MiB) in {:.1} s",
+            "{label}: wrote {} ({} row{}, {:.1} MiB) in {:.1} s",
             output.display(),
             out.info.rows,
-            if out.info.rows == 1 { "row" } else { "rows" },
+            integrity::plural(out.info.rows),
             out.info.bytes as f64 / (1 << 20) as f64,
             started.elapsed().as_secs_f64()
         );

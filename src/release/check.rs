@@ -298,9 +298,11 @@ pub fn verify_release(dir: &Path) -> Result<(String, bool)> {
         if p.is_empty() {
             writeln!(
                 out,
-                "{name}: ok ({} parts, {} rows, schema v{}{note}; sizes and sha256 match)",
+                "{name}: ok ({} part{}, {} row{}, schema v{}{note}; sizes and sha256 match)",
                 d.parts.len(),
+                crate::pipeline::integrity::plural(d.parts.len() as u64),
                 card::thousands(d.rows),
+                crate::pipeline::integrity::plural(d.rows),
                 d.schema_version
             )?;
         } else {

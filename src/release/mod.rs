@@ -569,9 +569,11 @@ pub fn release(req: &ReleaseRequest) -> Result<String> {
     let mut out = String::new();
     for (name, d) in &m.datasets {
         out.push_str(&format!(
-            "{name}: {} parts, {} rows, {:.1} MiB{}\n",
+            "{name}: {} part{}, {} row{}, {:.1} MiB{}\n",
             d.parts.len(),
+            crate::pipeline::integrity::plural(d.parts.len() as u64),
             card::thousands(d.rows),
+            crate::pipeline::integrity::plural(d.rows),
             d.bytes as f64 / (1u64 << 20) as f64,
             if d.archive.is_some() { " (+ .tar.zst)" } else { "" }
         ));

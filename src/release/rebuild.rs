@@ -124,7 +124,12 @@ pub fn rebuild(dir: &Path, opts: &RebuildOptions) -> Result<(String, bool)> {
             }
         }
         if differ.is_empty() {
-            writeln!(out, "{name}: identical ({} parts, the same bytes as the release)", d.parts.len())?;
+            writeln!(
+                out,
+                "{name}: identical ({} part{}, the same bytes as the release)",
+                d.parts.len(),
+                crate::pipeline::integrity::plural(d.parts.len() as u64)
+            )?;
             continue;
         }
         match &d.machine_dependent {
