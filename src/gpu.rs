@@ -100,10 +100,14 @@ pub fn say_once(message: String) {
     }
 }
 
-/// Why no adapter is to be opened, for a process environment and software choice already
+/// Why no adapter is to be opened, for a software choice and process environment already
 /// looked at: the answer does not change while the environment does not, and each look
 /// creates a Vulkan instance (tens of milliseconds), once per stage and shard of a run.
-type Refusal = ((bool, Vec<(std::ffi::OsString, std::ffi::OsString)>), String);
+struct Refusal {
+    allow_software: bool,
+    env: Vec<(std::ffi::OsString, std::ffi::OsString)>,
+    why: String,
+}
 
 /// Opens the adapter that `WGPU_ADAPTER_NAME` names (a substring of its name), or else the
 /// first of discrete, integrated, virtual, other, CPU adapters; backends follow
@@ -113,17 +117,19 @@ type Refusal = ((bool, Vec<(std::ffi::OsString, std::ffi::OsString)>), String);
 /// look again.
 pub fn open_device(label: &str, allow_software: bool) -> Result<OpenedDevice> {
     static REFUSED: std::sync::Mutex<Vec<Refusal>> = std::sync::Mutex::new(Vec::new());
-    let key = (allow_software, std::env::vars_os().collect::<Vec<_>>());
-    if let Some((_, why)) = REFUSED.lock().unwrap_or_else(|e| e.into_inner()).iter().find(|(k, _)| *k == key) {
-        bail!("{why}");
+    let env: Vec<_> = std::env::vars_os().collect();
+    let mut refused = REFUSED.lock().unwrap_or_else(|e| e.into_inner());
+    if let Some(r) = refused.iter().find(|r| r.allow_software == allow_software && r.env == env) {
+        bail!("{}", r.why);
     }
     let adapter = match choose_adapter(allow_software) {
         Ok(a) => a,
         Err(e) => {
-            REFUSED.lock().unwrap_or_else(|e| e.into_inner()).push((key, format!("{e:#}")));
+            refused.push(Refusal { allow_software, env, why: format!("{e:#}") });
             return Err(e);
         }
     };
+    drop(refused);
     let info = adapter.get_info();
     let limits = adapter.limits();
     let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {

@@ -116,8 +116,7 @@ fn a_run_says_where_it_computes_once() {
         .replace("scenes = 1", "scenes = 2");
     let p = common::write_pipeline(dir.path(), "tiny_fuse.toml", &cfg);
     let out = dir.path().join("out");
-    let mut run = std::process::Command::new(env!("CARGO_BIN_EXE_unitedvln"));
-    run.args(["run", p.to_str().unwrap(), "--out", out.to_str().unwrap()]).env("RUST_LOG", "info");
+    let mut run = common::command(&["run", p.to_str().unwrap(), "--out", out.to_str().unwrap()]);
     for k in ["XDG_RUNTIME_DIR", "NODEVICE_SELECT", "MESA_VK_DEVICE_SELECT", "DRI_PRIME"] {
         run.env_remove(k);
     }

@@ -22,12 +22,14 @@ pub fn unitedvln(args: &[&str]) -> Output {
 
 /// Runs the binary with arguments and extra environment variables.
 pub fn unitedvln_env(args: &[&str], env: &[(&str, &str)]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_unitedvln"))
-        .args(args)
-        .env("RUST_LOG", "info")
-        .envs(env.iter().copied())
-        .output()
-        .expect("binary runs")
+    command(args).envs(env.iter().copied()).output().expect("binary runs")
+}
+
+/// The binary with arguments and info logging, to be changed further before it runs.
+pub fn command(args: &[&str]) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_unitedvln"));
+    c.args(args).env("RUST_LOG", "info");
+    c
 }
 
 /// The GPU tests run on whatever wgpu adapter there is (lavapipe in CI). Without one (no
